@@ -1,0 +1,265 @@
+"""The HN-PPO agent: state, task start, and the per-minibatch update in the reference order.
+
+Per minibatch (SPEC section 3, steps 1-6):
+  1. loss and gradient over (theta, current embedding row, fresh critic if used);
+  2. clip by ONE joint global norm over all of them (``max_grad_norm``, 1e-4 in the paper);
+  3. step the embedding's Adam with its part;
+  4. lookahead: dTheta = the step theta's Adam would take on its clipped gradient, state not advanced;
+  5. the output regularizer's gradient w.r.t. theta at theta + dTheta, added UNCLIPPED to theta's gradient;
+  6. step theta's Adam (and the fresh critic's).
+
+The task id is traced data (``state.task_id``), embeddings/targets are fixed-size arrays, so one compiled
+update serves every task. A non-finite loss/gradient skips the whole step (params and optimizer states
+stay as they were) and is counted in the metrics and in ``state.skipped_steps``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from hnppo_jax.guards import tree_select
+from hnppo_jax.hypernet import HypernetSpec, generate_params, hypernet_init, record_targets
+from hnppo_jax.networks import NetworkSpec, Params, init_critic
+from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
+from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
+from hnppo_jax.regularizer import output_regularizer
+
+LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
+
+HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
+
+
+def _check_positive(name: str, value, allow_zero: bool = False) -> None:
+    ok = value >= 0 if allow_zero else value > 0
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"HNPPOConfig.{name} must be {bound}, got {value}")
+
+
+@dataclasses.dataclass(frozen=True)
+class HNPPOConfig:
+    """HN-PPO hyperparameters; defaults are the paper's (Table 6 and the run configs).
+
+    ``generated_critic=True`` is HN-PPO (the hypernetwork generates actor and critic); ``False`` is HN-PPO+fc
+    (a fresh plain critic per task). ``embedding_lr``/``critic_lr`` default to ``lr``. ``lookahead=False``
+    drops step 4 (dTheta = 0), an ablation, not the reference.
+    """
+
+    network: NetworkSpec = NetworkSpec()
+    generated_critic: bool = True
+    embedding_dim: int = 8
+    hypernet_hidden: tuple[int, ...] = (640, 640)
+    max_tasks: int = 6
+    lr: float = 0.005
+    embedding_lr: float | None = None
+    critic_lr: float | None = None
+    adam_eps: float = 1e-5
+    adam_flavor: str = "torch"
+    beta: float = 0.001
+    max_grad_norm: float = 1e-4
+    lookahead: bool = True
+    loss: PPOLossConfig = HNPPO_LOSS
+
+    def __post_init__(self):
+        if not isinstance(self.network, NetworkSpec):
+            raise ValueError(f"HNPPOConfig.network must be a NetworkSpec, got {type(self.network).__name__}")
+        if not isinstance(self.max_tasks, int) or self.max_tasks < 1:
+            raise ValueError(f"HNPPOConfig.max_tasks must be a positive int, got {self.max_tasks!r}")
+        _check_positive("lr", self.lr)
+        if self.embedding_lr is not None:
+            _check_positive("embedding_lr", self.embedding_lr)
+        if self.critic_lr is not None:
+            _check_positive("critic_lr", self.critic_lr)
+        _check_positive("adam_eps", self.adam_eps, allow_zero=True)
+        _check_positive("beta", self.beta, allow_zero=True)
+        _check_positive("max_grad_norm", self.max_grad_norm)
+        if self.adam_flavor not in ADAM_FLAVORS:
+            raise ValueError(f"HNPPOConfig.adam_flavor must be one of {ADAM_FLAVORS}, got {self.adam_flavor!r}")
+        if not isinstance(self.loss, PPOLossConfig):
+            raise ValueError(f"HNPPOConfig.loss must be a PPOLossConfig, got {type(self.loss).__name__}")
+        # HypernetSpec validates embedding_dim and hypernet_hidden.
+        object.__setattr__(self, "hypernet_hidden", tuple(self.hypernet_hidden))
+        self.hypernet_spec  # noqa: B018
+
+    @property
+    def hypernet_spec(self) -> HypernetSpec:
+        return HypernetSpec(target=self.network, generated_critic=self.generated_critic,
+                            embedding_dim=self.embedding_dim, hidden=self.hypernet_hidden)
+
+
+@struct.dataclass
+class HNPPOState:
+    theta: Params                      # hypernetwork weights (embeddings excluded)
+    embeddings: jax.Array              # [max_tasks, embedding_dim]
+    embedding_initialized: jax.Array   # [max_tasks] bool: slot drawn at some task start
+    targets: jax.Array                 # [max_tasks, n_outputs], h(e_t, theta) recorded at task start
+    target_mask: jax.Array             # [max_tasks] bool, t < task_id
+    task_id: jax.Array                 # int32 scalar, the current task
+    critic: Params | None              # fresh critic (HN-PPO+fc) or None
+    theta_opt_state: Any
+    embedding_opt_state: Any           # Adam state of the current embedding row only
+    critic_opt_state: Any
+    skipped_steps: jax.Array           # int32, non-finite steps skipped since init
+
+
+@dataclasses.dataclass(frozen=True)
+class HNPPOOptimizers:
+    theta: optax.GradientTransformation
+    embedding: optax.GradientTransformation
+    critic: optax.GradientTransformation
+
+
+def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
+    """Three separate Adams (the reference keeps one per parameter group; all restart every task)."""
+    adam = lambda lr: make_adam(lr, eps=config.adam_eps, flavor=config.adam_flavor)
+    return HNPPOOptimizers(
+        theta=adam(config.lr),
+        embedding=adam(config.lr if config.embedding_lr is None else config.embedding_lr),
+        critic=adam(config.lr if config.critic_lr is None else config.critic_lr))
+
+
+def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
+    """Fresh agent before any task: theta drawn (PyTorch-default init), no embedding drawn yet.
+
+    Call :func:`start_task` before training a task.
+    """
+    spec = config.hypernet_spec
+    theta_key, critic_key = jax.random.split(key)
+    theta = hypernet_init(theta_key, spec)
+    opts = make_optimizers(config)
+    embeddings = jnp.zeros((config.max_tasks, config.embedding_dim), jnp.float32)
+    critic = None if config.generated_critic else init_critic(critic_key, config.network)
+    return HNPPOState(
+        theta=theta,
+        embeddings=embeddings,
+        embedding_initialized=jnp.zeros((config.max_tasks,), bool),
+        targets=jnp.zeros((config.max_tasks, spec.n_outputs), jnp.float32),
+        target_mask=jnp.zeros((config.max_tasks,), bool),
+        task_id=jnp.zeros((), jnp.int32),
+        critic=critic,
+        theta_opt_state=opts.theta.init(theta),
+        embedding_opt_state=opts.embedding.init(embeddings[0]),
+        critic_opt_state=None if critic is None else opts.critic.init(critic),
+        skipped_steps=jnp.zeros((), jnp.int32))
+
+
+def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, config: HNPPOConfig) -> HNPPOState:
+    """Begin task ``task_id`` (traced or concrete int).
+
+    Draws that task's embedding N(0, 1) unless the slot already holds one (e.g. revisiting a task), records
+    the targets h(e_t, theta) for every t < task_id, restarts all optimizer states and re-initializes the
+    fresh critic (orthogonal, gain sqrt(2)).
+    """
+    if isinstance(task_id, int) and not 0 <= task_id < config.max_tasks:
+        raise ValueError(f"start_task: task_id must be in [0, {config.max_tasks}), got {task_id}")
+    spec = config.hypernet_spec
+    opts = make_optimizers(config)
+    task_id = jnp.asarray(task_id, jnp.int32)
+    emb_key, critic_key = jax.random.split(key)
+    drawn = jax.random.normal(emb_key, (config.embedding_dim,), jnp.float32)
+    row = jnp.where(state.embedding_initialized[task_id], state.embeddings[task_id], drawn)
+    embeddings = state.embeddings.at[task_id].set(row)
+    targets, mask = record_targets(state.theta, embeddings, task_id, spec)
+    critic = None if config.generated_critic else init_critic(critic_key, config.network)
+    return state.replace(
+        embeddings=embeddings,
+        embedding_initialized=state.embedding_initialized.at[task_id].set(True),
+        targets=targets,
+        target_mask=mask,
+        task_id=task_id,
+        critic=critic,
+        theta_opt_state=opts.theta.init(state.theta),
+        embedding_opt_state=opts.embedding.init(row),
+        critic_opt_state=None if critic is None else opts.critic.init(critic))
+
+
+def task_params(state: HNPPOState, task_id: jax.Array | int, config: HNPPOConfig) -> tuple[Params, Params]:
+    """``(actor, critic)`` for task ``task_id``: generated actor; generated or fresh critic."""
+    generated = generate_params(state.theta, state.embeddings[task_id], config.hypernet_spec)
+    critic = generated["critic"] if config.generated_critic else state.critic
+    return generated["actor"], critic
+
+
+def clip_by_joint_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
+    """PyTorch's ``clip_grad_norm_`` over the whole tree: scale by ``max_norm / (norm + 1e-6)`` if < 1.
+
+    Returns ``(clipped, norm_before)``. The 1e-6 (PyTorch's) keeps the clipped norm strictly below
+    ``max_norm``, which matters at the paper's 1e-4.
+    """
+    norm = optax.global_norm(grads)
+    scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
+    return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
+
+
+def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Callable:
+    """Build ``update_step(state, batch) -> (state, metrics)`` for one minibatch.
+
+    ``loss_fn(actor_params, critic_params, batch) -> (loss, aux_dict)``; by default the PPO loss of
+    ``config.loss``. ``batch`` is any pytree the loss understands (:class:`ppo.PPOBatch` by default).
+    """
+    spec = config.hypernet_spec
+    opts = make_optimizers(config)
+    loss_fn = make_ppo_loss(config.loss) if loss_fn is None else loss_fn
+
+    def objective(theta, embedding, critic, batch):
+        generated = generate_params(theta, embedding, spec)
+        critic_params = generated["critic"] if config.generated_critic else critic
+        return loss_fn(generated["actor"], critic_params, batch)
+
+    def update_step(state: HNPPOState, batch: Any) -> tuple[HNPPOState, dict]:
+        task_id = state.task_id
+        embedding = state.embeddings[task_id]
+
+        # 1. loss and gradient over (theta, current embedding, fresh critic or None).
+        (loss, aux), grads = jax.value_and_grad(objective, argnums=(0, 1, 2), has_aux=True)(
+            state.theta, embedding, state.critic, batch)
+        # 2. one joint global-norm clip.
+        (g_theta, g_embedding, g_critic), grad_norm = clip_by_joint_norm(grads, config.max_grad_norm)
+        clipped_norm = optax.global_norm((g_theta, g_embedding, g_critic))
+
+        # 3. the embedding's step.
+        emb_update, embedding_opt_state = opts.embedding.update(g_embedding, state.embedding_opt_state, embedding)
+        embeddings = state.embeddings.at[task_id].set(embedding + emb_update)
+
+        # 4.-5. lookahead dTheta (theta's optimizer state not advanced) and the regularizer's gradient there.
+        if config.beta > 0:
+            if config.lookahead:
+                delta = lookahead_step(opts.theta, g_theta, state.theta_opt_state, state.theta)
+            else:
+                delta = jax.tree_util.tree_map(jnp.zeros_like, state.theta)
+            reg_loss, g_reg = jax.value_and_grad(output_regularizer)(
+                state.theta, delta, state.embeddings, state.targets, state.target_mask, task_id,
+                config.beta, spec)
+        else:  # beta = 0 (ablation): the regularizer is identically zero; skip its cost.
+            reg_loss = jnp.zeros((), jnp.float32)
+            g_reg = jax.tree_util.tree_map(jnp.zeros_like, state.theta)
+        g_theta_total = jax.tree_util.tree_map(jnp.add, g_theta, g_reg)
+
+        # 6. theta's step (and the fresh critic's).
+        theta_update, theta_opt_state = opts.theta.update(g_theta_total, state.theta_opt_state, state.theta)
+        theta = optax.apply_updates(state.theta, theta_update)
+        critic, critic_opt_state = state.critic, state.critic_opt_state
+        if not config.generated_critic:
+            critic_update, critic_opt_state = opts.critic.update(g_critic, state.critic_opt_state, state.critic)
+            critic = optax.apply_updates(state.critic, critic_update)
+
+        reg_grad_norm = optax.global_norm(g_reg)
+        finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
+                  & jnp.isfinite(reg_grad_norm))
+        stepped = state.replace(theta=theta, embeddings=embeddings, critic=critic,
+                                theta_opt_state=theta_opt_state, embedding_opt_state=embedding_opt_state,
+                                critic_opt_state=critic_opt_state)
+        new_state = tree_select(finite, stepped, state)
+        nonfinite = jnp.logical_not(finite).astype(jnp.int32)
+        new_state = new_state.replace(skipped_steps=state.skipped_steps + nonfinite)
+        metrics = {"loss": loss, **aux, "grad_norm": grad_norm, "clipped_grad_norm": clipped_norm,
+                   "reg_loss": reg_loss, "reg_grad_norm": reg_grad_norm, "nonfinite": nonfinite}
+        return new_state, metrics
+
+    return update_step

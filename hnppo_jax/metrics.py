@@ -1,0 +1,78 @@
+"""Continual-learning metrics (paper section 4.2), plain NumPy on a success matrix.
+
+``R[i, j]`` = success rate on task j after training task i (i, j in 0..N-1):
+
+- accuracy A: mean of the lower triangle including the diagonal (i >= j);
+- forward transfer FT: mean of the strict upper triangle (i < j); defined as 0.0 for N = 1 (no such entry);
+- backward transfer BWT: mean over i > j of R[i, j] - R[j, j]; 0.0 for N = 1;
+- BWT+ = max(0, BWT); remembering REM = 1 - |min(BWT, 0)|.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+METRIC_NAMES = ("accuracy", "forward_transfer", "backward_transfer", "bwt_plus", "remembering")
+
+
+def _validate(R) -> np.ndarray:
+    try:
+        R = np.asarray(R, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"cl_metrics: success matrix is not numeric: {exc}") from None
+    if R.ndim != 2:
+        raise ValueError(f"cl_metrics: success matrix must be 2-D, got shape {R.shape}")
+    if R.size == 0:
+        raise ValueError("cl_metrics: success matrix is empty")
+    if R.shape[0] != R.shape[1]:
+        raise ValueError(f"cl_metrics: success matrix must be square (N x N), got shape {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise ValueError("cl_metrics: success matrix has non-finite entries")
+    if np.any(R < 0.0) or np.any(R > 1.0):
+        raise ValueError(f"cl_metrics: success rates must lie in [0, 1], got min {R.min()} max {R.max()}")
+    return R
+
+
+def cl_metrics(R) -> dict[str, float]:
+    """A, FT, BWT, BWT+, REM of one N x N success matrix, as plain Python floats."""
+    R = _validate(R)
+    n = R.shape[0]
+    lower = R[np.tril_indices(n)]
+    accuracy = float(np.mean(lower))
+    if n == 1:
+        forward, backward = 0.0, 0.0
+    else:
+        forward = float(np.mean(R[np.triu_indices(n, k=1)]))
+        rows, cols = np.tril_indices(n, k=-1)
+        backward = float(np.mean(R[rows, cols] - R[cols, cols]))
+    return {
+        "accuracy": accuracy,
+        "forward_transfer": forward,
+        "backward_transfer": backward,
+        "bwt_plus": float(max(0.0, backward)),
+        "remembering": float(1.0 - abs(min(backward, 0.0))),
+    }
+
+
+def aggregate_metrics(per_seed: Sequence[dict[str, float]]) -> dict:
+    """Mean and SEM (np.std with ddof 0, over sqrt(n)) of each metric over seeds.
+
+    Returns ``{"mean": {name: float}, "sem": {name: float}, "per_seed": [dict, ...]}``. Every dict must
+    have the same keys.
+    """
+    per_seed = list(per_seed)
+    if not per_seed:
+        raise ValueError("aggregate_metrics: need at least one per-seed metrics dict")
+    keys = list(per_seed[0])
+    for i, d in enumerate(per_seed):
+        if list(d) != keys and set(d) != set(keys):
+            raise ValueError(f"aggregate_metrics: seed {i} has keys {sorted(d)}, expected {sorted(keys)}")
+    n = len(per_seed)
+    mean, sem = {}, {}
+    for k in keys:
+        values = np.asarray([float(d[k]) for d in per_seed], dtype=np.float64)
+        mean[k] = float(np.mean(values))
+        sem[k] = float(np.std(values, ddof=0) / np.sqrt(n))
+    return {"mean": mean, "sem": sem, "per_seed": [dict(d) for d in per_seed]}
