@@ -192,7 +192,7 @@ def clip_by_joint_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
     Returns ``(clipped, norm_before)``. The 1e-6 (PyTorch's) keeps the clipped norm strictly below
     ``max_norm``, which matters at the paper's 1e-4.
     """
-    norm = optax.global_norm(grads)
+    norm = optax.tree.norm(grads)
     scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
     return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
 
@@ -221,7 +221,7 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
             state.theta, embedding, state.critic, batch)
         # 2. one joint global-norm clip.
         (g_theta, g_embedding, g_critic), grad_norm = clip_by_joint_norm(grads, config.max_grad_norm)
-        clipped_norm = optax.global_norm((g_theta, g_embedding, g_critic))
+        clipped_norm = optax.tree.norm((g_theta, g_embedding, g_critic))
 
         # 3. the embedding's step.
         emb_update, embedding_opt_state = opts.embedding.update(g_embedding, state.embedding_opt_state, embedding)
@@ -249,7 +249,7 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
             critic_update, critic_opt_state = opts.critic.update(g_critic, state.critic_opt_state, state.critic)
             critic = optax.apply_updates(state.critic, critic_update)
 
-        reg_grad_norm = optax.global_norm(g_reg)
+        reg_grad_norm = optax.tree.norm(g_reg)
         finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
                   & jnp.isfinite(reg_grad_norm))
         stepped = state.replace(theta=theta, embeddings=embeddings, critic=critic,

@@ -81,7 +81,7 @@ def make_ppo_update_step(config: PPOAgentConfig, loss_fn: Callable | None = None
     def update_step(state: PPOAgentState, batch: Any) -> tuple[PPOAgentState, dict]:
         (loss, aux), grads = jax.value_and_grad(
             lambda p: loss_fn(p[0], p[1], batch), has_aux=True)((state.actor, state.critic))
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         updates, opt_state = optimizer.update(grads, state.opt_state, (state.actor, state.critic))
         actor, critic = optax.apply_updates((state.actor, state.critic), updates)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
