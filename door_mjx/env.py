@@ -1,0 +1,229 @@
+"""The door-opening environment: pure `reset` / `step` functions over MJX, batched with `jax.vmap`.
+
+Each env carries its own world (`WorldParams`) in its state; the mjx.Model it steps is the base model with
+that world's fields written in (scene.apply_world_mjx), so a vmapped batch of envs is a batch of models
+that differ only in data. The task id is data too: one compiled program serves all six tasks.
+
+Semantics follow the reference (SPEC section 2): a floating hook with 6 motors, a 15-dim observation, the
+DoorGym reward terms, 0.08 s per policy step, 128 policy steps per episode, success when the door has
+reached |angle| >= 0.2 rad at any policy step. The reference computes each env step's reward from the state
+before that step and keeps only the last of the 4 repeated env steps; here the reward is read at the same
+moment, 3/4 into the policy step (`reward_substep`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
+
+from door_mjx import scene as scene_lib
+from door_mjx import tasks as tasks_lib
+from door_mjx import worlds as worlds_lib
+
+OBS_DIM = 15
+ACTION_DIM = 6
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardWeights:
+    """DoorGym's reward terms; the reference's weights are the defaults."""
+
+    distance: float = 1.0
+    log_distance: float = 1.0
+    log_eps: float = 0.005
+    constant: float = 5.0
+    orientation: float = 1.0
+    door_angle: float = 30.0
+    control: float = 1.0
+    lever_angle: float = 50.0
+
+    def __post_init__(self):
+        if self.log_eps <= 0:
+            raise ValueError(f"RewardWeights.log_eps must be > 0, got {self.log_eps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    physics: scene_lib.PhysicsConfig = scene_lib.PhysicsConfig()
+    reward: RewardWeights = RewardWeights()
+    ranges: worlds_lib.WorldRanges = worlds_lib.WorldRanges()
+    episode_length: int = 128  # policy steps
+    success_angle: float = 0.2  # rad
+    worlds_per_task: int = 3000
+    world_seed: int = 0
+    knob_per_episode: bool = True  # redraw the knob position at every training reset, as the reference
+    reset_noise: float = 0.3  # slides and z/y hinges
+    max_qvel: float = 100.0  # beyond this the physics is treated as diverged and the env is reset
+
+    def __post_init__(self):
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if self.worlds_per_task < 1:
+            raise ValueError(f"worlds_per_task must be >= 1, got {self.worlds_per_task}")
+        if not 0 < self.success_angle < 1.57:
+            raise ValueError(f"success_angle must be in (0, 1.57), got {self.success_angle}")
+        if self.reset_noise < 0 or self.max_qvel <= 0:
+            raise ValueError("reset_noise must be >= 0 and max_qvel > 0")
+
+    @property
+    def reward_substep(self) -> int:
+        return max(1, (3 * self.physics.substeps) // 4)
+
+
+@struct.dataclass
+class EnvState:
+    data: mjx.Data
+    world: worlds_lib.WorldParams
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array  # episode ended at this step (always by the time limit)
+    steps: jax.Array  # policy steps taken in this episode
+    success: jax.Array  # |door angle| has reached success_angle in this episode
+    key: jax.Array
+    metrics: dict
+
+
+def _quat_to_euler(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw])
+
+
+class DoorEnv:
+    """Holds the compiled-once scene; `reset` and `step` are pure functions of their arguments."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = config
+        self.mj_model, self.ids = scene_lib.build_model(config.physics)
+        self.base_model = mjx.put_model(self.mj_model)
+
+    # -- pieces -----------------------------------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        return OBS_DIM
+
+    @property
+    def action_size(self) -> int:
+        return ACTION_DIM
+
+    def model_for(self, world: worlds_lib.WorldParams):
+        return scene_lib.apply_world_mjx(self.base_model, world, self.ids, self.config.physics)
+
+    def world(self, task, index, knob_key=None) -> worlds_lib.WorldParams:
+        w = worlds_lib.sample_world(task, index, self.config.world_seed, self.config.ranges)
+        if knob_key is not None:
+            sy, sz = worlds_lib.sample_knob_shift(knob_key, w.handle, self.config.ranges)
+            w = w.replace(knob_shift_y=sy, knob_shift_z=sz)
+        return w
+
+    def knob_target(self, data):
+        return data.site_xpos[self.ids.target_site]
+
+    def fingertip(self, data):
+        return data.site_xpos[self.ids.fingertip_site]
+
+    def door_angle(self, data):
+        return data.qpos[self.ids.door_qpos]
+
+    def lever_angle(self, data):
+        return data.qpos[self.ids.handle_qpos]
+
+    def observe(self, data):
+        return jnp.concatenate([data.qpos[:6], data.qvel[:6], self.fingertip(data) - self.knob_target(data)])
+
+    def reward(self, data, world, action):
+        w = self.config.reward
+        d = self.fingertip(data) - self.knob_target(data)
+        dist = jnp.linalg.norm(d)
+        e_hook = _quat_to_euler(data.xquat[self.ids.hook_body])
+        e_knob = _quat_to_euler(data.xquat[self.ids.handle_body])
+        e_diff = (e_hook - e_knob).at[0].set(0.0)
+        lever = jnp.where(world.handle == tasks_lib.LEVER, jnp.abs(self.lever_angle(data)), 0.0)
+        return (-w.distance * dist - w.log_distance * jnp.log(dist**2 + w.log_eps) - w.constant
+                - w.orientation * jnp.linalg.norm(e_diff) + w.door_angle * jnp.abs(self.door_angle(data))
+                - w.control * jnp.mean(action**2) + w.lever_angle * lever)
+
+    # -- API --------------------------------------------------------------------------------------------
+    def reset(self, key, task, world_index=None) -> EnvState:
+        """A new episode of task `task` on world `world_index` (drawn at random from the training pool
+        when None). Evaluation passes a held-out index from `worlds.eval_world_index`."""
+        cfg = self.config
+        key, k_world, k_knob = jax.random.split(key, 3)
+        if world_index is None:
+            world_index = jax.random.randint(k_world, (), 0, cfg.worlds_per_task)
+            world = self.world(task, world_index, k_knob if cfg.knob_per_episode else None)
+        else:
+            world = self.world(task, world_index)
+        return self._initial_state(key, world)
+
+    def step(self, state: EnvState, action) -> EnvState:
+        """One policy step (physics.substeps physics steps with the action held)."""
+        cfg = self.config
+        model = self.model_for(state.world)
+        action = jnp.clip(action, -1.0, 1.0)
+        data = state.data.replace(ctrl=action)
+
+        def substep(d, _):
+            return mjx.step(model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=cfg.reward_substep)
+        reward = self.reward(data, state.world, action)
+        data, _ = jax.lax.scan(substep, data, None, length=cfg.physics.substeps - cfg.reward_substep)
+        data = mjx.kinematics(model, data)  # positions of the final state, for the observation
+
+        obs = self.observe(data)
+        ok = (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+              & jnp.all(jnp.abs(data.qvel) < cfg.max_qvel) & jnp.isfinite(reward) & jnp.all(jnp.isfinite(obs)))
+        steps = state.steps + 1
+        success = jnp.maximum(state.success, (jnp.abs(self.door_angle(data)) >= cfg.success_angle) * 1.0)
+        done = (steps >= cfg.episode_length) * 1.0
+        new = state.replace(data=data, obs=obs, reward=reward, done=done, steps=steps, success=success)
+        # Diverged physics: start this env over on the same world and count it; the learner sees the
+        # fresh observation and zero reward, never a NaN.
+        key, k_reset = jax.random.split(state.key)
+        fresh = self._initial_state(k_reset, state.world)
+        fresh = fresh.replace(done=done, steps=steps, metrics=new.metrics)
+        new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, fresh)
+        metrics = {"door_angle": self.door_angle(new.data), "lever_angle": self.lever_angle(new.data),
+                   "success": new.success, "nonfinite_resets": 1.0 - ok,
+                   "distance": jnp.linalg.norm(self.fingertip(new.data) - self.knob_target(new.data))}
+        return new.replace(key=key, metrics=metrics)
+
+    def _initial_state(self, key, world) -> EnvState:
+        """Robot at its start pose plus the reference's noise, door and lever closed, zero velocity."""
+        key, k_pos, k_roll = jax.random.split(key, 3)
+        model = self.model_for(world)
+        n = self.config.reset_noise
+        noise = jax.random.uniform(k_pos, (5,), minval=-n, maxval=n)
+        roll = jax.random.uniform(k_roll, (), minval=0.0, maxval=3.13)
+        qpos = jnp.zeros(self.mj_model.nq).at[:5].set(noise).at[5].set(roll)
+        data = mjx.forward(model, mjx.make_data(model).replace(qpos=qpos))
+        zero = jnp.zeros(())
+        metrics = {"door_angle": zero, "lever_angle": zero, "success": zero, "nonfinite_resets": zero,
+                   "distance": jnp.linalg.norm(self.fingertip(data) - self.knob_target(data))}
+        return EnvState(data=data, world=world, obs=self.observe(data), reward=zero, done=zero,
+                        steps=jnp.zeros((), jnp.int32), success=zero, key=key, metrics=metrics)
+
+    def auto_reset_step(self, state: EnvState, action, task) -> tuple[EnvState, jax.Array]:
+        """`step`, then start a new training episode (new world) where the episode ended.
+
+        Returns the new state and the observation that ended the episode (the bootstrap input for a
+        time-limit truncation), which the reset replaces in `state.obs`."""
+        new = self.step(state, action)
+        key, k = jax.random.split(new.key)
+        fresh = self.reset(k, task)
+        final_obs = new.obs
+        done = new.done > 0
+        keep = ("reward", "done", "metrics")
+        merged = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh.replace(key=key),
+                              new.replace(key=key))
+        merged = merged.replace(**{k_: getattr(new, k_) for k_ in keep})
+        return merged, final_obs
