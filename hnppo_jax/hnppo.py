@@ -83,9 +83,8 @@ class HNPPOConfig:
             raise ValueError(f"HNPPOConfig.adam_flavor must be one of {ADAM_FLAVORS}, got {self.adam_flavor!r}")
         if not isinstance(self.loss, PPOLossConfig):
             raise ValueError(f"HNPPOConfig.loss must be a PPOLossConfig, got {type(self.loss).__name__}")
-        # HypernetSpec validates embedding_dim and hypernet_hidden.
         object.__setattr__(self, "hypernet_hidden", tuple(self.hypernet_hidden))
-        self.hypernet_spec  # noqa: B018
+        _ = self.hypernet_spec  # building it validates embedding_dim and hypernet_hidden (HypernetSpec's checks)
 
     @property
     def hypernet_spec(self) -> HypernetSpec:

@@ -149,3 +149,10 @@ def test_spec_validation():
         HypernetSpec(embedding_dim=0)
     with pytest.raises(ValueError, match="hidden"):
         HypernetSpec(hidden=(640, -1))
+
+
+def test_embeddings_standard_normal():
+    from hnppo_jax.hypernet import init_embeddings
+    e = np.asarray(init_embeddings(jax.random.PRNGKey(0), 500, 8))
+    assert e.shape == (500, 8)
+    assert abs(e.mean()) < 0.05 and abs(e.std() - 1.0) < 0.05
