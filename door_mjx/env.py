@@ -175,7 +175,7 @@ class DoorEnv:
             return mjx.step(model, d), None
 
         data, _ = jax.lax.scan(substep, data, None, length=cfg.reward_substep)
-        reward = self.reward(data, state.world, action)
+        reward = self.reward(data, state.world, action).astype(jnp.float32)
         data, _ = jax.lax.scan(substep, data, None, length=cfg.physics.substeps - cfg.reward_substep)
         data = mjx.kinematics(model, data)  # positions of the final state, for the observation
 
@@ -183,8 +183,8 @@ class DoorEnv:
         ok = (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
               & jnp.all(jnp.abs(data.qvel) < cfg.max_qvel) & jnp.isfinite(reward) & jnp.all(jnp.isfinite(obs)))
         steps = state.steps + 1
-        success = jnp.maximum(state.success, (jnp.abs(self.door_angle(data)) >= cfg.success_angle) * 1.0)
-        done = (steps >= cfg.episode_length) * 1.0
+        success = jnp.maximum(state.success, (jnp.abs(self.door_angle(data)) >= cfg.success_angle).astype(jnp.float32))
+        done = (steps >= cfg.episode_length).astype(jnp.float32)
         new = state.replace(data=data, obs=obs, reward=reward, done=done, steps=steps, success=success)
         # Diverged physics: start this env over on the same world and count it; the learner sees the
         # fresh observation and zero reward, never a NaN.
@@ -193,7 +193,7 @@ class DoorEnv:
         fresh = fresh.replace(done=done, steps=steps, metrics=new.metrics)
         new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, fresh)
         metrics = {"door_angle": self.door_angle(new.data), "lever_angle": self.lever_angle(new.data),
-                   "success": new.success, "nonfinite_resets": 1.0 - ok,
+                   "success": new.success, "nonfinite_resets": 1.0 - ok.astype(jnp.float32),
                    "distance": jnp.linalg.norm(self.fingertip(new.data) - self.knob_target(new.data))}
         return new.replace(key=key, metrics=metrics)
 

@@ -36,8 +36,8 @@ def _yaw_rot(yaw):
     return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def scripted_action(env, state, script: ScriptState, clear_margin: float = 0.03):
-    """(action, new script state) for one env (vmap it over a batch)."""
+def scripted_action(env, state, script: ScriptState, clear_margin: float = 0.03, press_lever=True):
+    """(action, new script state) for one env (vmap it over a batch). `press_lever` may be traced."""
     ids, d, w = env.ids, state.data, state.world
     is_lever = w.handle == tasks_lib.LEVER
     door_angle = d.qpos[ids.door_qpos]
@@ -55,7 +55,7 @@ def scripted_action(env, state, script: ScriptState, clear_margin: float = 0.03)
     local = jnp.stack([
         jnp.where(phase == 3, x_gap + 0.25 * w.opening, x_gap),
         y_t,
-        jnp.select([phase == 0, (phase >= 2) & is_lever], [z_rest + 0.07, z_rest - 0.15], z_rest),
+        jnp.select([phase == 0, (phase >= 2) & is_lever], [z_rest + 0.07, jnp.where(press_lever, z_rest - 0.15, z_rest)], z_rest),
     ])
     target_root = origin + door_rot @ local
 
@@ -81,23 +81,21 @@ def scripted_action(env, state, script: ScriptState, clear_margin: float = 0.03)
     nxt = jnp.select(
         [(phase == 0) & (err < 0.012) & ang_ok & slow,
          (phase == 1) & lowered & slow,
-         (phase == 2) & (clear | ~is_lever)],
+         (phase == 2) & (clear | ~is_lever | ~jnp.asarray(press_lever))],
         [1, 2, 3], phase)
     return action, ScriptState(phase=nxt.astype(jnp.int32))
 
 
-def scripted_episode(env, key, task, world_index, *, press_lever: bool = True):
-    """One episode under the scripted opener. With press_lever=False the lever is never pressed: the hook
-    pulls or pushes the handle straight away (the latch test). Returns (final env state, per-step trace)."""
+def scripted_episode(env, key, task, world_index, press_lever=True):
+    """One episode under the scripted opener. With press_lever=False the hook bar only rests on a lever and
+    the hook pulls or pushes the handle straight away (the latch test). Returns (final env state, per-step trace)."""
     state = env.reset(key, task, world_index)
 
     def body(carry, _):
         s, sc = carry
-        a, sc = scripted_action(env, s, sc)
-        if not press_lever:  # skip phase 2: go from "lowered" straight to pulling or pushing
-            sc = sc.replace(phase=jnp.where(sc.phase == 2, 3, sc.phase))
+        a, sc = scripted_action(env, s, sc, press_lever=press_lever)
         s = env.step(s, a)
-        return (s, sc), {"phase": sc.phase, "door_angle": s.metrics["door_angle"],
+        return (s, sc), {"action": a, "phase": sc.phase, "door_angle": s.metrics["door_angle"],
                          "lever_angle": s.metrics["lever_angle"], "success": s.success}
 
     (state, _), trace = jax.lax.scan(body, (state, init_script()), None, length=env.config.episode_length)

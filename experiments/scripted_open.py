@@ -32,7 +32,7 @@ def main(argv=None):
     from door_mjx.env import DoorEnv
 
     env = DoorEnv()
-    run = jax.jit(jax.vmap(lambda k, t, i: scripted.scripted_episode(env, k, t, i, press_lever=not args.no_press)[0].success,
+    run = jax.jit(jax.vmap(lambda k, t, i: scripted.scripted_episode(env, k, t, i, not args.no_press)[0].success,
                            in_axes=(0, None, 0)))
     result = {}
     for task in tasks:

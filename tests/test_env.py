@@ -1,0 +1,238 @@
+"""door_mjx: scene, worlds, env API, fidelity of the fast timestep, the latch, and scripted openings.
+
+Compiled functions are built once per module (fixtures of module scope) and shared between tests; tasks are
+batched as data, so one compile covers all six.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from door_mjx import scene, scripted, tasks, worlds
+from door_mjx.env import ACTION_DIM, OBS_DIM, DoorEnv, EnvConfig, RewardWeights
+
+ALL_TASKS = jnp.arange(6)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return DoorEnv()
+
+
+@pytest.fixture(scope="module")
+def batched(env):
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, 0, 0)))
+    step = jax.jit(jax.vmap(env.step))
+    return reset, step
+
+
+@pytest.fixture(scope="module")
+def scripted_runs(env):
+    """Scripted episodes on 2 eval worlds of each task, pressing the lever (first half) or not (second)."""
+    n = 2
+    task_ids = jnp.tile(jnp.repeat(ALL_TASKS, n), 2)
+    idx = worlds.eval_world_index(jnp.tile(jnp.arange(n), 12))
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(7), 6 * n), (2, 1))
+    press = jnp.arange(24) < 12
+    run = jax.jit(jax.vmap(lambda k, t, i, p: scripted.scripted_episode(env, k, t, i, p)))
+    state, trace = run(keys, task_ids, idx, press)
+    half = lambda tree, sl: jax.tree.map(lambda x: x[sl], tree)  # noqa: E731
+    out = {True: half((state, trace), slice(0, 12)), False: half((state, trace), slice(12, 24))}
+    return np.asarray(task_ids[:12]), np.asarray(keys[:12]), np.asarray(idx[:12]), out
+
+
+def test_contact_slots_small(env):
+    slots = scene.contact_slots(env.base_model)
+    assert 0 < slots <= 20, slots
+    # every geom is excluded from default collision: only explicit pairs can touch
+    assert np.all(env.mj_model.geom_contype == 0) and np.all(env.mj_model.geom_conaffinity == 0)
+
+
+def test_shapes_dtypes_and_all_tasks_step(env, batched):
+    reset, step = batched
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    s = reset(keys, ALL_TASKS, jnp.arange(6))
+    assert s.obs.shape == (6, OBS_DIM) and s.obs.dtype == jnp.float32
+    a = jnp.zeros((6, ACTION_DIM))
+    s2 = step(s, a)
+    assert s2.obs.shape == (6, OBS_DIM) and s2.reward.shape == (6,) and s2.reward.dtype == jnp.float32
+    assert s2.done.dtype == jnp.float32 and s2.success.shape == (6,)
+    assert set(s2.metrics) >= {"door_angle", "success", "nonfinite_resets", "lever_angle"}
+    assert np.all(np.isfinite(np.asarray(s2.obs))) and np.all(np.isfinite(np.asarray(s2.reward)))
+    np.testing.assert_array_equal(np.asarray(s2.world.task), np.arange(6))
+    assert np.all(np.asarray(s2.steps) == 1)
+
+
+def test_determinism(env, batched):
+    reset, step = batched
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+
+    def run():
+        s = reset(keys, ALL_TASKS, jnp.arange(6) + 10)
+        out = []
+        for i in range(3):
+            s = step(s, jnp.full((6, ACTION_DIM), 0.3 * (i + 1)))
+            out.append(np.asarray(s.obs))
+        return np.stack(out)
+
+    np.testing.assert_array_equal(run(), run())
+
+
+def test_worlds_in_ranges_and_deterministic():
+    r = worlds.WorldRanges()
+    for task in range(6):
+        w = jax.jit(lambda i, t=task: worlds.sample_worlds(t, i, 0))(jnp.arange(3000))
+        for name in ("door_height", "door_thickness", "door_stiffness", "door_damping", "lever_stiffness",
+                     "lever_damping", "lever_range", "knob_friction", "knob_shift_z", "grip_radius",
+                     "stem_length", "stem_radius"):
+            lo, hi = getattr(r, name)
+            v = np.asarray(getattr(w, name))
+            assert v.min() >= lo and v.max() <= hi, (task, name)
+        sy = np.asarray(w.knob_shift_y)
+        if tasks.TASKS[task].handle == tasks.LEVER:
+            assert np.all(sy == 0)
+        else:
+            assert sy.min() >= r.pull_shift_y[0] and sy.max() <= r.pull_shift_y[1] and sy.std() > 0.03
+        assert np.all(np.asarray(w.task) == task)
+    a, b = worlds.sample_world(3, 17, 5), worlds.sample_world(3, 17, 5)
+    c = worlds.sample_world(3, 18, 5)
+    assert float(a.door_height) == float(b.door_height) and float(a.door_height) != float(c.door_height)
+    assert worlds.eval_world_index(0) >= 3000  # held-out pool is disjoint from training indices
+
+
+def test_world_fields_same_for_mjx_and_mujoco(env):
+    """The MJX model and a MuJoCo C model written from the same world agree field by field."""
+    w = worlds.sample_world(4, 3, 0)
+    mx = env.model_for(w)
+    m = scene.apply_world_mujoco(env.mj_model.__copy__(), jax.tree.map(np.asarray, w), env.ids,
+                                 env.config.physics)
+    for name in scene.world_fields(w, env.ids, env.config.physics):
+        np.testing.assert_allclose(np.asarray(getattr(mx, name)), getattr(m, name), rtol=1e-6, atol=1e-7)
+
+
+def test_random_actions_stay_finite(env):
+    """256 envs x 1000 policy steps of random actions (with auto-reset through episodes)."""
+    b = 256
+    task_ids = jnp.arange(b) % 6
+
+    @jax.jit
+    def chunk(s, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (b, ACTION_DIM), minval=-1.0, maxval=1.0)
+            s, _ = jax.vmap(env.auto_reset_step)(s, a, task_ids)
+            bad = ~jnp.isfinite(s.obs).all() | ~jnp.isfinite(s.reward).all()
+            return s, (bad, s.metrics["nonfinite_resets"].sum())
+        return jax.lax.scan(body, s, jax.random.split(key, 100))
+
+    s = jax.jit(jax.vmap(env.reset, in_axes=(0, 0)))(jax.random.split(jax.random.PRNGKey(2), b), task_ids)
+    bad, resets = 0, 0.0
+    for i in range(10):
+        s, (bad_i, res_i) = chunk(s, jax.random.PRNGKey(100 + i))
+        bad += int(np.asarray(bad_i).sum())
+        resets += float(np.asarray(res_i).sum())
+    assert bad == 0
+    assert resets <= 0.001 * b * 1000, resets  # diverged physics is rare (and reset when it happens)
+    assert np.all(np.isfinite(np.asarray(s.data.qpos)))
+
+
+def test_nonfinite_state_is_reset_and_counted(env, batched):
+    reset, step = batched
+    s = reset(jax.random.split(jax.random.PRNGKey(3), 6), ALL_TASKS, jnp.arange(6))
+    qvel = s.data.qvel.at[2, 0].set(jnp.nan)
+    s = s.replace(data=s.data.replace(qvel=qvel))
+    s2 = step(s, jnp.zeros((6, ACTION_DIM)))
+    counts = np.asarray(s2.metrics["nonfinite_resets"])
+    assert counts[2] == 1 and counts.sum() == 1
+    assert np.all(np.isfinite(np.asarray(s2.obs))) and np.all(np.isfinite(np.asarray(s2.reward)))
+    assert np.all(np.isfinite(np.asarray(s2.data.qvel)))
+
+
+def test_scripted_opener_opens_every_task(scripted_runs):
+    task_ids, _, _, out = scripted_runs
+    success = np.asarray(out[True][0].success)
+    for t in range(6):
+        assert success[task_ids == t].min() == 1.0, (t, success)
+
+
+def test_latch_holds_lever_doors_shut(scripted_runs):
+    """Pulling or pushing a lever door without turning the lever does not open it."""
+    task_ids, _, _, out = scripted_runs
+    state, trace = out[False]
+    max_angle = np.abs(np.asarray(trace["door_angle"])).max(axis=1)
+    lever = np.isin(task_ids, [2, 3, 4, 5])
+    assert np.all(max_angle[lever] < 0.02), max_angle
+    assert np.all(np.asarray(state.success)[lever] == 0)
+    # the same hook motion opens the pull doors, which have no latch
+    assert np.all(max_angle[~lever] >= 0.2)
+    # the hook really worked the handle: it reached the pulling/pushing phase
+    assert np.all(np.asarray(trace["phase"])[:, -1] == 3)
+
+
+def test_fidelity_fast_timestep_against_1ms(scripted_runs):
+    """The scripted controls of 10 ms x 8 episodes, replayed at 1 ms x 80: same outcome, close angles."""
+    task_ids, keys, idx, out = scripted_runs
+    state, trace = out[True]
+    fine = DoorEnv(EnvConfig(physics=scene.PhysicsConfig(timestep=0.001, substeps=80)))
+
+    def replay(key, task, i, acts):
+        def body(s, a):
+            s = fine.step(s, a)
+            return s, s.metrics["door_angle"]
+
+        s, angle = jax.lax.scan(body, fine.reset(key, task, i), acts)
+        return angle, s.success
+
+    a_fine, s_fine = jax.jit(jax.vmap(replay))(keys, task_ids, idx, trace["action"])
+    a_fast, a_fine = np.asarray(trace["door_angle"]), np.asarray(a_fine)
+    np.testing.assert_array_equal(np.asarray(state.success), np.asarray(s_fine))
+    assert np.all(np.asarray(s_fine) == 1.0)
+    cross_fast = np.argmax(np.abs(a_fast) >= 0.2, axis=1)
+    cross_fine = np.argmax(np.abs(a_fine) >= 0.2, axis=1)
+    assert np.all(np.abs(cross_fast - cross_fine) <= 3), (cross_fast, cross_fine)
+    diff = np.abs(a_fast - a_fine)
+    assert np.median(diff) < 0.02 and diff.max() < 0.2, (np.median(diff), diff.max())
+
+
+def test_brax_env_api(env):
+    from brax.envs.wrappers import training as brax_wrappers
+
+    from door_mjx.brax_env import BraxDoorEnv
+
+    benv = brax_wrappers.wrap(BraxDoorEnv(task=2, env=env), episode_length=4, action_repeat=1)
+    s = jax.jit(benv.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    step = jax.jit(benv.step)
+    for _ in range(5):
+        s = step(s, jnp.zeros((3, ACTION_DIM)))
+    assert s.obs.shape == (3, OBS_DIM) and s.reward.shape == (3,)
+    assert "success" in s.metrics and np.all(np.isfinite(np.asarray(s.obs)))
+    with pytest.raises(ValueError):
+        BraxDoorEnv(task=6, env=env)
+
+
+def test_bad_config_and_task_ids():
+    with pytest.raises(ValueError):
+        EnvConfig(episode_length=0)
+    with pytest.raises(ValueError):
+        scene.PhysicsConfig(timestep=-0.01)
+    with pytest.raises(ValueError):
+        RewardWeights(log_eps=0.0)
+    with pytest.raises(ValueError):
+        worlds.WorldRanges(door_height=(2.5, 2.0))
+    for bad in (-1, 6, 1.5, True):
+        with pytest.raises(ValueError):
+            tasks.check_task_id(bad)
+    assert dataclasses.is_dataclass(EnvConfig())
+
+
+def test_door_ranges_follow_table():
+    assert [t.door_range for t in tasks.TASKS] == [(0.0, 1.57), (-1.57, 0.0), (0.0, 1.57), (-1.57, 0.0),
+                                                   (-1.57, 0.0), (0.0, 1.57)]
+    m, _ = scene.build_model()
+    assert m.nu == 6 and np.all(m.actuator_gear[:, 0] == 2.0)
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "fingertip") >= 0
+    assert isinstance(mjx.put_model(m), mjx.Model)
