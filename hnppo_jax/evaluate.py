@@ -1,0 +1,52 @@
+"""Deterministic evaluation on the held-out worlds: the learning curve and the accuracy matrix's rows.
+
+``evaluate(actor_params, task_id) -> metrics`` runs one episode of ``episode_length`` policy steps on each
+of ``n_worlds`` fixed evaluation worlds of the task (``worlds.eval_world_index(arange(n_worlds))``, the
+reset noise drawn from a key fixed per world), acting with the Gaussian mean, and reports the success rate
+as the env defines it (``state.success`` at the end of the episode). Actor params and task id are traced
+data: one compiled program serves every task, every method and (vmapped) every seed.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from door_mjx.env import DoorEnv, EnvConfig
+from door_mjx.worlds import eval_world_index
+from hnppo_jax.networks import actor_apply
+
+
+def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
+                  env: DoorEnv | None = None) -> Callable:
+    """Build ``evaluate(actor_params, task_id) -> {"success", "door_angle", "nonfinite_resets"}``.
+
+    ``success``: fraction of worlds whose door reached the success angle; ``door_angle``: mean over worlds
+    of the largest |door angle| reached (a continuous companion of the success rate);
+    ``nonfinite_resets``: diverged-physics resets during the evaluation.
+    """
+    if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
+        raise ValueError(f"n_worlds must be a positive int, got {n_worlds!r}")
+    env = DoorEnv(env_config) if env is None else env
+    length = env_config.episode_length
+
+    def evaluate(actor_params, task_id):
+        idx = jnp.arange(n_worlds)
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(eval_seed), i))(idx)
+        state = jax.vmap(env.reset, in_axes=(0, None, 0))(keys, task_id, eval_world_index(idx))
+
+        def step(c, _):
+            s, max_angle, resets = c
+            mean, _ = actor_apply(actor_params, s.obs)
+            s = jax.vmap(env.step)(s, mean)
+            max_angle = jnp.maximum(max_angle, jnp.abs(s.metrics["door_angle"]))
+            return (s, max_angle, resets + s.metrics["nonfinite_resets"]), None
+
+        zeros = jnp.zeros((n_worlds,), jnp.float32)
+        (state, max_angle, resets), _ = jax.lax.scan(step, (state, zeros, zeros), None, length=length)
+        return {"success": jnp.mean(state.success), "door_angle": jnp.mean(max_angle),
+                "nonfinite_resets": jnp.sum(resets)}
+
+    return evaluate

@@ -1,0 +1,363 @@
+"""The continual-learning trainer: one compiled program per task step, task id and agent as data.
+
+PureJaxRL style: ``make_*`` builders return pure functions; jit / vmap (over seeds) happen outside.
+
+- :func:`make_train_task` -> ``train_task(agent_state, task_id, key) -> (agent_state, metrics)``: one task as
+  one ``lax.scan`` over evaluation periods, each a ``lax.scan`` over ``eval_every`` PPO updates followed by a
+  deterministic evaluation on the held-out worlds (the learning curve).
+- The CLI runs the same pieces split at the evaluation points so it can print progress from the host:
+  :func:`make_begin_task` (agent task start + env reset), :func:`make_train_chunk` (``eval_every`` updates,
+  one compiled program reused for every chunk of every task) and :func:`evaluate.make_evaluate`.
+
+One PPO update: a rollout ``lax.scan`` of ``rollout_steps`` over ``num_envs`` envs with
+``env.auto_reset_step``; running reward normalization (divide by the running std of the discounted return,
+clip +-``reward_clip``); GAE where every episode end is a time-limit truncation bootstrapped with the value
+of the episode's final observation; advantages normalized over the whole rollout; ``epochs`` x
+``minibatches`` minibatch steps of the agent's update (which skips and counts non-finite steps).
+
+Agents ("slots"): an HN-PPO agent stores one embedding per slot; the trainer uses the task's *position in
+the sequence* as its slot (so the regularizer's targets and its 1/T are over the tasks trained before, for
+any sequence such as 0,2,3), and passes the task id to the env. ``hnppo-fresh`` (a new agent per task)
+always trains slot 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from door_mjx.env import DoorEnv, EnvConfig, EnvState
+from door_mjx.tasks import NUM_TASKS
+from hnppo_jax import evaluate as evaluate_lib
+from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task, task_params
+from hnppo_jax.networks import actor_apply, critic_apply, gaussian_log_prob, gaussian_sample
+from hnppo_jax.ppo import (PPOBatch, RewardNormalizerState, compute_gae, normalize_advantages,
+                           reward_normalizer_init, reward_normalizer_update)
+from hnppo_jax.ppo_agent import (PPOAgentConfig, make_ppo_update_step, ppo_agent_init,
+                                 ppo_agent_reset_optimizer)
+
+METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
+HN_METHODS = ("hnppo-fresh", "hnppo", "hnppo-fc")
+FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One study's hyperparameters (defaults: the paper's budgets, see experiments/presets.py).
+
+    ``updates_per_task[t]`` is the number of PPO updates on task id ``t`` (each ``num_envs * rollout_steps``
+    policy steps) and must be a multiple of ``eval_every`` (the learning-curve period, also the host-side
+    chunk). ``ppo`` holds the plain-PPO baselines' settings, ``hnppo`` the HN-PPO ones (its
+    ``generated_critic`` is set from the method). ``ppo-finetune`` restarts its Adam state at every task
+    (as HN-PPO does), keeping the networks.
+    """
+
+    method: str = "hnppo"
+    env: EnvConfig = EnvConfig()
+    hnppo: HNPPOConfig = HNPPOConfig()
+    ppo: PPOAgentConfig = PPOAgentConfig()
+    num_envs: int = 8
+    rollout_steps: int = 4096
+    updates_per_task: tuple[int, ...] = (366, 366, 366, 366, 732, 732)
+    epochs: int = 10
+    minibatches: int = 256
+    eval_every: int = 6
+    eval_worlds: int = 100
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    reward_clip: float = 10.0
+    eval_seed: int = 0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        ups = self.updates_per_task
+        if isinstance(ups, int):
+            ups = (ups,) * NUM_TASKS
+        ups = tuple(int(u) for u in ups)
+        object.__setattr__(self, "updates_per_task", ups)
+        if len(ups) != NUM_TASKS:
+            raise ValueError(f"updates_per_task needs {NUM_TASKS} entries (one per task id), got {len(ups)}")
+        for name in ("num_envs", "rollout_steps", "epochs", "minibatches", "eval_every", "eval_worlds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        if any(u < 1 for u in ups):
+            raise ValueError(f"updates per task must be positive, got {ups}")
+        bad = [u for u in ups if u % self.eval_every]
+        if bad:
+            raise ValueError(f"updates per task {ups} must be multiples of eval_every={self.eval_every}")
+        if self.batch_size % self.minibatches:
+            raise ValueError(f"the batch num_envs*rollout_steps = {self.num_envs}*{self.rollout_steps} = "
+                             f"{self.batch_size} does not divide into {self.minibatches} minibatches")
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise ValueError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma}, {self.gae_lambda}")
+        if not self.reward_clip > 0:
+            raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
+        if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
+            raise ValueError(f"hnppo.max_tasks must be >= {NUM_TASKS}")
+        want_generated = self.method != "hnppo-fc"
+        if self.is_hn and self.hnppo.generated_critic != want_generated:
+            object.__setattr__(self, "hnppo", dataclasses.replace(self.hnppo, generated_critic=want_generated))
+
+    @property
+    def is_hn(self) -> bool:
+        return self.method in HN_METHODS
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.batch_size
+
+    def chunks(self, task_id: int) -> int:
+        return self.updates_per_task[task_id] // self.eval_every
+
+    def program_key(self) -> "TrainConfig":
+        """The fields that shape the compiled chunk program (method -> agent kind; budgets dropped)."""
+        kind = "hnppo-fc" if self.method == "hnppo-fc" else ("hnppo" if self.is_hn else "ppo")
+        return dataclasses.replace(
+            self, method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1, eval_seed=0,
+            hnppo=self.hnppo if self.is_hn else HNPPOConfig(), ppo=PPOAgentConfig() if self.is_hn else self.ppo)
+
+
+# --------------------------------------------------------------------------------------------- agents
+
+
+class Agent(NamedTuple):
+    """The method-specific pieces, all pure: ``init(key)``, ``begin(state, slot, key)`` (task start),
+    ``params(state, slot) -> (actor, critic)``, ``update(state, batch) -> (state, metrics)``."""
+
+    init: Callable
+    begin: Callable
+    params: Callable
+    update: Callable
+
+
+def make_agent(config: TrainConfig) -> Agent:
+    method = config.method
+    if config.is_hn:
+        hc = config.hnppo
+
+        def init(key):
+            return hnppo_init(key, hc)
+
+        def begin(state, slot, key):
+            k_init, k_start = jax.random.split(key)
+            if method == "hnppo-fresh":
+                return start_task(hnppo_init(k_init, hc), 0, k_start, hc)
+            return start_task(state, slot, k_start, hc)
+
+        def params(state, slot):
+            return task_params(state, slot, hc)
+
+        return Agent(init, begin, params, make_update_step(hc))
+
+    pc = config.ppo
+
+    def init(key):
+        return ppo_agent_init(key, pc)
+
+    def begin(state, slot, key):
+        if method == "ppo":
+            return ppo_agent_init(key, pc)
+        return ppo_agent_reset_optimizer(state, pc)  # ppo-finetune: keep the networks, restart Adam
+
+    def params(state, slot):
+        return state.actor, state.critic
+
+    return Agent(init, begin, params, make_ppo_update_step(pc))
+
+
+def agent_slot(config: TrainConfig, position: int) -> int:
+    """The agent slot (embedding index) of the task at ``position`` in the sequence."""
+    return 0 if config.method == "hnppo-fresh" else position
+
+
+def skipped_steps(state) -> jax.Array:
+    return state.skipped_steps
+
+
+# --------------------------------------------------------------------------------------------- carry
+
+
+@struct.dataclass
+class TaskCarry:
+    """What crosses updates within a task (restarted at every task start)."""
+
+    agent: Any
+    env_state: EnvState
+    reward_norm: RewardNormalizerState
+    key: jax.Array
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array  # normalized
+    raw_reward: jax.Array
+    done: jax.Array
+    final_obs: jax.Array
+    success: jax.Array
+    nonfinite_resets: jax.Array
+
+
+def seed_key(seed: int) -> jax.Array:
+    return jax.random.PRNGKey(seed)
+
+
+def init_key(key: jax.Array) -> jax.Array:
+    """The agent-initialization key of a seed's key."""
+    return jax.random.fold_in(key, 1_000)
+
+
+def task_key(key: jax.Array, task_id) -> jax.Array:
+    """The key of one (seed, task): derived, never carried from an earlier task (resume-safe)."""
+    return jax.random.fold_in(jax.random.fold_in(key, 2_000), task_id)
+
+
+# --------------------------------------------------------------------------------------------- builders
+
+
+def make_reset_envs(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
+    """``reset_envs(key, task_id) -> EnvState [num_envs]``: fresh training episodes of the task."""
+    env = DoorEnv(config.env) if env is None else env
+
+    def reset_envs(key, task_id):
+        return jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, config.num_envs), task_id)
+
+    return reset_envs
+
+
+def split_task_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(agent_key, env_key, carry_key)`` of one (seed, task) key."""
+    k_agent, k_env, k_carry = jax.random.split(key, 3)
+    return k_agent, k_env, k_carry
+
+
+def make_begin_task(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
+    """``begin_task(agent_state, slot, task_id, key) -> TaskCarry``: agent task start, fresh envs of the
+    task, a fresh reward normalizer."""
+    reset_envs = make_reset_envs(config, env)
+    agent = make_agent(config)
+
+    def begin_task(agent_state, slot, task_id, key):
+        k_agent, k_env, k_carry = split_task_key(key)
+        return TaskCarry(agent=agent.begin(agent_state, slot, k_agent), env_state=reset_envs(k_env, task_id),
+                         reward_norm=reward_normalizer_init(config.num_envs), key=k_carry)
+
+    return begin_task
+
+
+def make_train_chunk(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
+    """``train_chunk(carry, slot, task_id) -> (carry, metrics)``: ``eval_every`` PPO updates as one
+    ``lax.scan``; metrics are arrays with a leading ``[eval_every]`` axis."""
+    env = DoorEnv(config.env) if env is None else env
+    agent = make_agent(config)
+    n_mb = config.minibatches
+    mb_size = config.batch_size // n_mb
+
+    def rollout(carry: TaskCarry, actor, critic, task_id):
+        def step(c, _):
+            env_state, rn, key = c
+            key, k_act = jax.random.split(key)
+            obs = env_state.obs
+            mean, log_std = actor_apply(actor, obs)
+            action = gaussian_sample(k_act, mean, log_std)
+            log_prob = gaussian_log_prob(mean, log_std, action)
+            value = critic_apply(critic, obs)
+            env_state, final_obs = jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(env_state, action, task_id)
+            done = env_state.done
+            rn, reward = reward_normalizer_update(rn, env_state.reward, done > 0, config.gamma,
+                                                  config.reward_clip)
+            tr = Transition(obs=obs, action=action, log_prob=log_prob, value=value, reward=reward,
+                            raw_reward=env_state.reward, done=done, final_obs=final_obs,
+                            success=env_state.success, nonfinite_resets=env_state.metrics["nonfinite_resets"])
+            return (env_state, rn, key), tr
+
+        (env_state, rn, key), traj = jax.lax.scan(
+            step, (carry.env_state, carry.reward_norm, carry.key), None, length=config.rollout_steps)
+        return carry.replace(env_state=env_state, reward_norm=rn, key=key), traj
+
+    def one_update(carry: TaskCarry, slot, task_id):
+        actor, critic = agent.params(carry.agent, slot)
+        carry, traj = rollout(carry, actor, critic, task_id)
+        next_values = critic_apply(critic, traj.final_obs)
+        ended = traj.done > 0
+        advantages, returns = compute_gae(traj.reward, traj.value, next_values, ended, ended,
+                                          config.gamma, config.gae_lambda)
+        advantages = normalize_advantages(advantages)
+        flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])
+        batch = PPOBatch(obs=flat(traj.obs), actions=flat(traj.action), old_log_probs=flat(traj.log_prob),
+                         old_values=flat(traj.value), advantages=flat(advantages), returns=flat(returns))
+
+        def epoch(c, _):
+            agent_state, key = c
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, config.batch_size)
+            mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
+            agent_state, m = jax.lax.scan(agent.update, agent_state, mbs)
+            return (agent_state, key), m
+
+        key, k_epochs = jax.random.split(carry.key)
+        (agent_state, _), m = jax.lax.scan(epoch, (carry.agent, k_epochs), None, length=config.epochs)
+        episodes = jnp.sum(traj.done)
+        metrics = {
+            "loss": jnp.mean(m["loss"]), "policy_loss": jnp.mean(m["policy_loss"]),
+            "value_loss": jnp.mean(m["value_loss"]), "entropy": jnp.mean(m["entropy"]),
+            "approx_kl": jnp.mean(m["approx_kl"]), "grad_norm": jnp.mean(m["grad_norm"]),
+            "nonfinite_updates": jnp.sum(m["nonfinite"]),
+            "nonfinite_resets": jnp.sum(traj.nonfinite_resets),
+            "reward": jnp.mean(traj.raw_reward),
+            "episodes": episodes,
+            "train_success": jnp.sum(traj.success * traj.done) / jnp.maximum(episodes, 1.0),
+        }
+        return carry.replace(agent=agent_state, key=key), metrics
+
+    def train_chunk(carry: TaskCarry, slot, task_id):
+        return jax.lax.scan(lambda c, _: one_update(c, slot, task_id), carry, None, length=config.eval_every)
+
+    return train_chunk
+
+
+def make_train_task(config: TrainConfig, num_updates: int | None = None, env: DoorEnv | None = None) -> Callable:
+    """``train_task(agent_state, task_id, key, slot=task_id) -> (agent_state, metrics)``, pure.
+
+    The whole task is one ``lax.scan`` over ``num_updates // eval_every`` periods of ``eval_every`` updates,
+    each followed by a deterministic evaluation on the held-out worlds. ``num_updates`` is static (default:
+    the largest budget in ``config.updates_per_task``; one program per distinct budget). ``task_id``,
+    ``slot`` and the agent state are traced: jit once, reuse for every task, vmap over seeds
+    (``jax.vmap(train_task, in_axes=(0, None, 0))``). Metrics: ``train`` ``[periods, eval_every]`` arrays,
+    ``eval`` ``[periods]`` arrays (success rate, ...).
+    """
+    env = DoorEnv(config.env) if env is None else env
+    num_updates = max(config.updates_per_task) if num_updates is None else int(num_updates)
+    if num_updates < config.eval_every or num_updates % config.eval_every:
+        raise ValueError(f"num_updates={num_updates} must be a positive multiple of eval_every={config.eval_every}")
+    begin = make_begin_task(config, env)
+    chunk = make_train_chunk(config, env)
+    agent = make_agent(config)
+    evaluate = evaluate_lib.make_evaluate(config.env, config.eval_worlds, config.eval_seed, env)
+
+    def train_task(agent_state, task_id, key, slot=None):
+        slot = task_id if slot is None else slot
+        carry = begin(agent_state, slot, task_id, key)
+
+        def period(c, _):
+            c, train_metrics = chunk(c, slot, task_id)
+            actor, _ = agent.params(c.agent, slot)
+            return c, (train_metrics, evaluate(actor, task_id))
+
+        carry, (train_metrics, eval_metrics) = jax.lax.scan(period, carry, None,
+                                                            length=num_updates // config.eval_every)
+        return carry.agent, {"train": train_metrics, "eval": eval_metrics}
+
+    return train_task
