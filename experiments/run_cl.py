@@ -298,6 +298,7 @@ def _write_outputs(out: Path, record: dict, config, args, progress: dict) -> dic
         **record,
         "accuracy_matrix": R.tolist(),
         "door_angle_matrix": D.tolist(),
+        "distance_matrix": np.asarray(progress["dist_rows"], np.float64).transpose(1, 0, 2).tolist(),
         "metrics": agg,
         "after_training_success": [[float(R[s, i, i]) for i in range(len(tasks))] for s in range(len(seeds))],
         "curves": progress["curves"],
@@ -311,13 +312,13 @@ def _write_outputs(out: Path, record: dict, config, args, progress: dict) -> dic
     with open(out / "curves.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "seed", "task_position", "task", "env_steps_task", "env_steps_total",
-                    "success", "door_angle", "train_success", "reward"])
+                    "success", "door_angle", "distance", "train_success", "reward"])
         offset = 0
         for c in progress["curves"]:
             for s, seed in enumerate(seeds):
                 for k, steps in enumerate(c["env_steps"]):
                     w.writerow([args.method, seed, c["position"], c["task"], steps, offset + steps,
-                                c["success"][s][k], c["door_angle"][s][k], c["train_success"][s][k],
+                                c["success"][s][k], c["door_angle"][s][k], c["distance"][s][k], c["train_success"][s][k],
                                 c["reward"][s][k]])
             offset += c["env_steps"][-1]
     _plots(out, args, progress, R)
@@ -401,7 +402,7 @@ def run(config, args, log=print) -> dict:
 
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}
-    progress = {"rows": [], "door_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
+    progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
                 "nonfinite_resets": [], "wall_time_s": 0.0, "done_tasks": 0}
     ck = _last_checkpoint(out) if args.resume else None
     if ck is not None:
@@ -424,7 +425,7 @@ def run(config, args, log=print) -> dict:
                                 reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
                                 key=k_carry)
         curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
-                 "door_angle": [[] for _ in seeds], "train_success": [[] for _ in seeds],
+                 "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds], "train_success": [[] for _ in seeds],
                  "reward": [[] for _ in seeds]}
         nf_updates = np.zeros(n_seeds, np.int64)
         nf_resets = np.zeros(n_seeds, np.float64)
@@ -445,6 +446,7 @@ def run(config, args, log=print) -> dict:
             for s in range(n_seeds):
                 curve["success"][s].append(float(ev["success"][s]))
                 curve["door_angle"][s].append(float(ev["door_angle"][s]))
+                curve["distance"][s].append(float(ev["distance"][s]))
                 curve["train_success"][s].append(float(np.mean(m["train_success"][s])))
                 curve["reward"][s].append(float(np.mean(m["reward"][s])))
             if c > 0 or pos > progress["done_tasks"] or rate is not None:
@@ -461,10 +463,12 @@ def run(config, args, log=print) -> dict:
         # Row pos of R.
         row = np.zeros((n_seeds, len(tasks)))
         door_row = np.zeros((n_seeds, len(tasks)))
+        dist_row = np.zeros((n_seeds, len(tasks)))
         for q, tq in enumerate(tasks):
             if q == pos:  # the same program on the same params as the last curve point
                 row[:, q] = [curve["success"][s][-1] for s in range(n_seeds)]
                 door_row[:, q] = [curve["door_angle"][s][-1] for s in range(n_seeds)]
+                dist_row[:, q] = [curve["distance"][s][-1] for s in range(n_seeds)]
                 continue
             if config.is_hn and not fresh:
                 actor = progs["actor"](agents, train.agent_slot(config, min(pos, q)))
@@ -475,9 +479,11 @@ def run(config, args, log=print) -> dict:
             ev = jax.device_get(evaluate(actor, tq))
             row[:, q] = ev["success"]
             door_row[:, q] = ev["door_angle"]
+            dist_row[:, q] = ev["distance"]
             nf_resets += np.asarray(ev["nonfinite_resets"])
         progress["rows"].append(row.tolist())
         progress["door_rows"].append(door_row.tolist())
+        progress["dist_rows"].append(dist_row.tolist())
         progress["curves"].append(curve)
         progress["nonfinite_updates"].append(nf_updates.tolist())
         progress["nonfinite_resets"].append(nf_resets.tolist())

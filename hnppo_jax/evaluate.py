@@ -21,10 +21,11 @@ from hnppo_jax.networks import actor_apply
 
 def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
                   env: DoorEnv | None = None) -> Callable:
-    """Build ``evaluate(actor_params, task_id) -> {"success", "door_angle", "nonfinite_resets"}``.
+    """Build ``evaluate(actor_params, task_id) -> {"success", "door_angle", "distance", "nonfinite_resets"}``.
 
     ``success``: fraction of worlds whose door reached the success angle; ``door_angle``: mean over worlds
-    of the largest |door angle| reached (a continuous companion of the success rate);
+    of the largest |door angle| reached; ``distance``: mean final hook-to-knob distance (continuous
+    companions of the success rate);
     ``nonfinite_resets``: diverged-physics resets during the evaluation.
     """
     if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
@@ -47,6 +48,6 @@ def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
         zeros = jnp.zeros((n_worlds,), jnp.float32)
         (state, max_angle, resets), _ = jax.lax.scan(step, (state, zeros, zeros), None, length=length)
         return {"success": jnp.mean(state.success), "door_angle": jnp.mean(max_angle),
-                "nonfinite_resets": jnp.sum(resets)}
+                "distance": jnp.mean(state.metrics["distance"]), "nonfinite_resets": jnp.sum(resets)}
 
     return evaluate

@@ -1,0 +1,151 @@
+"""The continual-learning trainer and its CLI (experiments.run_cl), on the smoke preset.
+
+A module-scoped fixture runs each method once (two tasks, two seeds, in-process ``main(argv)``); the tests
+inspect those outputs. Programs are cached per config inside run_cl, so reruns (same seed twice, resume)
+reuse the compiled programs. Budget: ~3 chunk programs + 1 eval + 1 env-reset compile.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import run_cl
+from hnppo_jax.metrics import cl_metrics
+
+METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
+SMOKE = ["--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--quiet"]
+
+
+def _run(out, method, *extra):
+    return run_cl.main(["--method", method, "--out", str(out), *SMOKE, *extra])
+
+
+def _load(out):
+    return json.loads((out / "results.json").read_text())
+
+
+def _numbers(results):
+    """Everything but the wall time."""
+    return {k: v for k, v in results.items() if k != "wall_time_s"}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    outs = {}
+    for m in METHODS:
+        outs[m] = root / m
+        _run(outs[m], m)
+    return root, outs
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_smoke_results(runs, method):
+    _, outs = runs
+    out = outs[method]
+    r = _load(out)
+    assert r["method"] == method and r["tasks"] == [0, 1] and r["seeds"] == [1, 2]
+    R = np.asarray(r["accuracy_matrix"])
+    assert R.shape == (2, 2, 2)
+    assert np.all((R >= 0) & (R <= 1))
+    for s in range(2):
+        assert r["metrics"]["per_seed"][s] == pytest.approx(cl_metrics(R[s]))
+        assert r["after_training_success"][s] == [R[s, 0, 0], R[s, 1, 1]]
+    for k, v in r["metrics"]["mean"].items():
+        assert v == pytest.approx(np.mean([d[k] for d in r["metrics"]["per_seed"]]))
+    assert set(r["metrics"]["mean"]) == set(cl_metrics(R[0]))
+    assert r["env_steps"] == 2 * 2 * 4 * 16  # 2 tasks x 2 updates x 4 envs x 16 steps
+    assert len(r["curves"]) == 2 and len(r["curves"][0]["success"]) == 2
+    assert r["curves"][1]["env_steps"] == [64, 128]
+    assert np.asarray(r["nonfinite_updates"]).shape == (2, 2)
+    assert np.asarray(r["nonfinite_resets"]).shape == (2, 2)
+    assert r["wall_time_s"] > 0
+    for f in ("curves.csv", "curves.png", "accuracy_matrix.png", "study.json",
+              "checkpoints/after_task_0.msgpack", "checkpoints/after_task_1.msgpack"):
+        assert (out / f).is_file(), f
+    assert len((out / "curves.csv").read_text().strip().splitlines()) == 1 + 2 * 2 * 2
+
+
+def test_seeds_differ_from_one_compile(runs):
+    _, outs = runs
+    for m in METHODS:
+        r = _load(outs[m])
+        # Success rates of a 2-update smoke run are usually all 0; the continuous companions must differ.
+        d = np.asarray(r["distance_matrix"])
+        assert d.shape == (2, 2, 2) and not np.allclose(d[0], d[1]), m
+        assert r["curves"][0]["reward"][0] != r["curves"][0]["reward"][1], m
+    # One chunk program per agent kind, traced once for both tasks and both seeds (task id is data).
+    kinds = {}
+    for m in METHODS:
+        cfg = run_cl.build_config(run_cl.build_parser().parse_args(
+            ["--method", m, "--out", "x", *SMOKE]), None)
+        kinds[cfg.program_key()] = run_cl._chunk_program(cfg.program_key())
+    assert len(kinds) == 3  # ppo (ppo, ppo-finetune), hnppo (hnppo, hnppo-fresh), hnppo-fc
+    for prog in kinds.values():
+        assert prog._cache_size() == 1
+    cfg = run_cl.build_config(run_cl.build_parser().parse_args(["--method", "ppo", "--out", "x", *SMOKE]), None)
+    assert run_cl._eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
+
+
+def test_same_seed_twice_identical(runs):
+    root, outs = runs
+    again = root / "hnppo-again"
+    _run(again, "hnppo")
+    assert _numbers(_load(again)) == _numbers(_load(outs["hnppo"]))
+
+
+@pytest.mark.parametrize("method", ["hnppo", "ppo"])
+def test_resume_equals_uninterrupted(runs, method):
+    root, outs = runs
+    out = root / f"{method}-resumed"
+    res = _run(out, method, "--stop-after-task", "0")
+    assert res["stopped"] and not (out / "results.json").exists()
+    assert (out / "checkpoints/after_task_0.msgpack").is_file()
+    _run(out, method, "--resume")
+    assert _numbers(_load(out)) == _numbers(_load(outs[method]))
+
+
+BAD = [
+    (["--method", "sac"], "unknown method"),
+    (["--preset", "huge"], "unknown preset"),
+    (["--tasks", "0,7"], "task ids must be in"),
+    (["--tasks", "0,0"], "must not repeat"),
+    (["--tasks", "3-1"], "bad task range"),
+    (["--seeds", ""], "--seeds is empty"),
+    (["--seeds", ","], "--seeds is empty"),
+    (["--updates-per-task", "0"], "must be positive"),
+    (["--steps-per-task", "-5"], "must be positive"),
+    (["--num-envs", "0"], "must be positive"),
+    (["--eval-worlds", "0"], "must be positive"),
+    (["--minibatches", "3"], "does not divide into 3 minibatches"),
+    (["--updates-per-task", "3", "--eval-every", "2"], "multiples of eval_every"),
+]
+
+
+@pytest.mark.parametrize("extra,message", BAD)
+def test_bad_input(tmp_path, capsys, extra, message):
+    out = tmp_path / "study"
+    argv = ["--method", "hnppo", "--out", str(out), "--tasks", "0,1", "--seeds", "1", "--preset", "smoke"]
+    # later flags win in argparse; put the bad one last
+    with pytest.raises(SystemExit) as exc:
+        run_cl.main(argv + extra)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_out_with_other_study(runs, capsys):
+    _, outs = runs
+    out = outs["hnppo"]
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    with pytest.raises(SystemExit):
+        _run(out, "hnppo", "--lr", "0.001")
+    assert "holds a different study" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _run(out, "hnppo", "--lr", "0.001", "--resume")
+    assert "holds a different study" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _run(out, "hnppo")  # the same study without --resume
+    assert "pass --resume" in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
