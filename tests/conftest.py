@@ -1,9 +1,5 @@
 """Test session setup: a per-session persistent JAX compilation cache, so identical programs (the env step
 inside several trainer/eval programs, the same program built by several tests) compile once.
-
-XLA's backend optimizations are lowered for the session (``jax_disable_most_optimizations``): the tests
-check behaviour on tiny budgets, where the compile (30-80 s per env program on 2 cores) dominates and the
-optimized code's speed does not matter.
 """
 
 import tempfile
@@ -14,4 +10,3 @@ _CACHE_DIR = tempfile.mkdtemp(prefix="hnppo_jax_test_cache_")
 jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-jax.config.update("jax_disable_most_optimizations", True)
