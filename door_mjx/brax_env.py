@@ -2,6 +2,8 @@
 
 brax's training wrappers own the time limit and auto-reset (EpisodeWrapper, AutoResetWrapper), so this
 adapter reports done = 0 and leaves the episode length to them (pass episode_length=128 to brax's train).
+brax 0.14's PPO needs `door_mjx.brax_compat.ensure_brax_compat()` on jax >= 0.10 (checked: it then trains
+this env; the training benchmark against brax belongs to experiments).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ class BraxDoorEnv(brax_base.Env):
         return "mjx"
 
     def _wrap(self, s, info) -> brax_base.State:
-        metrics = {"success": s.success, "door_angle": jnp.abs(s.metrics["door_angle"]),
+        metrics = {"reward": s.reward, "success": s.success, "door_angle": jnp.abs(s.metrics["door_angle"]),
                    "nonfinite_resets": s.metrics["nonfinite_resets"]}
         return brax_base.State(pipeline_state=s, obs=s.obs, reward=s.reward, done=jnp.zeros(()),
                                metrics=metrics, info=info)

@@ -236,3 +236,11 @@ def test_door_ranges_follow_table():
     assert m.nu == 6 and np.all(m.actuator_gear[:, 0] == 2.0)
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "fingertip") >= 0
     assert isinstance(mjx.put_model(m), mjx.Model)
+
+
+def test_brax_compat_shim_replicates():
+    from door_mjx.brax_compat import ensure_brax_compat
+
+    ensure_brax_compat()
+    rep = jax.device_put_replicated({"a": jnp.arange(3.0)}, jax.local_devices()[:1])
+    assert rep["a"].shape == (1, 3) and float(rep["a"][0, 2]) == 2.0

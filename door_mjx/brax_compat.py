@@ -1,0 +1,25 @@
+"""A workaround that lets brax 0.14's PPO run on jax >= 0.10, where `jax.device_put_replicated` is gone.
+
+brax.training.agents.ppo.train still calls `jax.device_put_replicated(tree, devices)`; this installs an
+equivalent (a pmap that returns the tree replicated along a new leading device axis) only when jax lacks
+it. It changes the `jax` module, so it is opt-in: call `ensure_brax_compat()` before brax's train.
+"""
+
+from __future__ import annotations
+
+import jax
+
+
+def _device_put_replicated(x, devices):
+    n = len(devices)
+    return jax.pmap(lambda _: x, devices=devices)(jax.numpy.arange(n))
+
+
+def ensure_brax_compat() -> bool:
+    """Install the shim if needed; returns whether it was installed."""
+    try:
+        jax.device_put_replicated  # noqa: B018  (the attribute access raises on jax >= 0.10)
+        return False
+    except AttributeError:
+        jax.device_put_replicated = _device_put_replicated
+        return True
