@@ -33,7 +33,11 @@ PAPER = Preset(
 # 4 epochs x 16 minibatches of 1,024; 24 updates = 393,216 policy steps per task (tasks 4-5: 48 updates,
 # 786,432), a 100-world evaluation every 6 updates. Cost estimate, see CPU_COST below.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(24, 24, 24, 24, 48, 48),
-             epochs=4, minibatches=16, eval_every=6, eval_worlds=100)
+             epochs=4, minibatches=16, eval_every=6, eval_worlds=100,
+             doc="Measured (2 shared cores, hnppo, 1 seed): one update + one 100-world eval = 27-30 s "
+                 "(`run_cl --method hnppo --tasks 0 --seeds 1 --preset cpu --updates-per-task 3 --eval-every 1`), "
+                 "i.e. ~16 s per update and ~12 s per eval; 216 updates + 66 evals for tasks 0-5 = ~4,300 s "
+                 "(~1.2 h) plus ~2.5 min compile; under 3 h even at 2x contention.")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
@@ -41,4 +45,4 @@ SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6,
 
 PRESETS = {p.name: p for p in (PAPER, CPU, SMOKE)}
 
-CPU_COST = """(filled in from a measured timing; see the module docstring of experiments.run_cl)"""
+CPU_COST = CPU.doc
