@@ -36,7 +36,7 @@ def _fast_compile():
     program on 2 cores) dominates and the optimized code's speed does not matter. Restored afterwards."""
     import jax
 
-    old = jax.config.jax_disable_most_optimizations
+    old = jax.config.read("jax_disable_most_optimizations")
     jax.config.update("jax_disable_most_optimizations", True)
     yield
     jax.config.update("jax_disable_most_optimizations", old)
