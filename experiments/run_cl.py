@@ -10,8 +10,9 @@ curve) and a progress line; after the task, row i of the accuracy matrix R and a
 
 R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j);
 ppo-finetune the current agent; ppo and hnppo-fresh (a new agent per task) the agent trained on task j
-when j <= i and the current agent (trained on task i) when j > i (``--per-task-eval own``, the default), or
-the current agent everywhere (``--per-task-eval current``).
+when j <= i and the current agent when j > i (``--per-task-eval own``), or the current agent (trained on
+task i) everywhere (``--per-task-eval current``, the default: the reading that gives the paper's PPO its
+REM of 0.29; with ``own`` these methods cannot forget by construction).
 
 Outputs in ``--out``: study.json (the study's identity), results.json, curves.csv, curves.png,
 accuracy_matrix.png, checkpoints/.
@@ -99,8 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
-    p.add_argument("--per-task-eval", choices=("own", "current"), default="own",
-                   help="ppo/hnppo-fresh: evaluate earlier tasks with their own agent (default) or the current one")
+    p.add_argument("--per-task-eval", choices=("own", "current"), default="current",
+                   help="ppo/hnppo-fresh: evaluate earlier tasks with the current agent (default) or their own")
     p.add_argument("--compile-cache", default=os.environ.get("HNPPO_JAX_CACHE"),
                    help="JAX persistent compilation cache dir (default $HNPPO_JAX_CACHE; none if unset)")
     p.add_argument("--quiet", action="store_true")
