@@ -14,20 +14,28 @@ moment, 3/4 into the policy step (`reward_substep`).
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
 from flax import struct
 from mujoco import mjx
 
+from door_mjx import cpu_backend, kinematics
 from door_mjx import scene as scene_lib
 from door_mjx import tasks as tasks_lib
 from door_mjx import worlds as worlds_lib
 
 OBS_DIM = 15
 ACTION_DIM = 6
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+@struct.dataclass
+class CpuPhysics:
+    """The MuJoCo C backend's per-env state: the simulation is rebuilt from (qpos, qvel) at every step."""
+
+    qpos: jax.Array
+    qvel: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +68,8 @@ class EnvConfig:
     knob_per_episode: bool = True  # redraw the knob position at every training reset, as the reference
     reset_noise: float = 0.3  # slides and z/y hinges
     max_qvel: float = 100.0  # beyond this the physics is treated as diverged and the env is reset
+    backend: str = "auto"  # "mjx" (MJX-JAX), "mujoco" (MuJoCo C via a callback), "auto": mujoco on CPU
+    threads: int = 0  # MuJoCo C threads (0: all cores)
 
     def __post_init__(self):
         if self.episode_length < 1:
@@ -70,6 +80,15 @@ class EnvConfig:
             raise ValueError(f"success_angle must be in (0, 1.57), got {self.success_angle}")
         if self.reset_noise < 0 or self.max_qvel <= 0:
             raise ValueError("reset_noise must be >= 0 and max_qvel > 0")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
+
+    def resolved_backend(self) -> str:
+        if self.backend != "auto":
+            return self.backend
+        return "mujoco" if jax.default_backend() == "cpu" else "mjx"
 
     @property
     def reward_substep(self) -> int:
@@ -78,7 +97,7 @@ class EnvConfig:
 
 @struct.dataclass
 class EnvState:
-    data: mjx.Data
+    data: mjx.Data | CpuPhysics  # by backend; both have .qpos and .qvel
     world: worlds_lib.WorldParams
     obs: jax.Array
     reward: jax.Array
@@ -89,21 +108,18 @@ class EnvState:
     metrics: dict
 
 
-def _quat_to_euler(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return jnp.stack([roll, pitch, yaw])
-
-
 class DoorEnv:
     """Holds the compiled-once scene; `reset` and `step` are pure functions of their arguments."""
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
+        self.backend = config.resolved_backend()
         self.mj_model, self.ids = scene_lib.build_model(config.physics)
         self.base_model = mjx.put_model(self.mj_model)
+        self._cpu = None
+        if self.backend == "mujoco":
+            self._cpu = cpu_backend.BatchedMujocoPhysics(self.mj_model, self.ids, config.physics,
+                                                         config.reward_substep, config.threads)
 
     # -- pieces -----------------------------------------------------------------------------------------
     @property
@@ -124,11 +140,8 @@ class DoorEnv:
             w = w.replace(knob_shift_y=sy, knob_shift_z=sz)
         return w
 
-    def knob_target(self, data):
-        return data.site_xpos[self.ids.target_site]
-
-    def fingertip(self, data):
-        return data.site_xpos[self.ids.fingertip_site]
+    def frames(self, qpos, world) -> kinematics.Frames:
+        return kinematics.frames(qpos, world, self.ids, self.config.physics)
 
     def door_angle(self, data):
         return data.qpos[self.ids.door_qpos]
@@ -136,19 +149,24 @@ class DoorEnv:
     def lever_angle(self, data):
         return data.qpos[self.ids.handle_qpos]
 
-    def observe(self, data):
-        return jnp.concatenate([data.qpos[:6], data.qvel[:6], self.fingertip(data) - self.knob_target(data)])
+    def observe(self, qpos, qvel, world):
+        f = self.frames(qpos, world)
+        return jnp.concatenate([qpos[:6], qvel[:6], f.fingertip - f.target])
 
-    def reward(self, data, world, action):
+    def distance(self, qpos, world):
+        f = self.frames(qpos, world)
+        return jnp.linalg.norm(f.fingertip - f.target)
+
+    def reward(self, qpos, world, action):
+        """DoorGym's reward terms at configuration qpos (the orientation term compares the hook's and the
+        knob's Euler angles with the roll zeroed, as the reference)."""
         w = self.config.reward
-        d = self.fingertip(data) - self.knob_target(data)
-        dist = jnp.linalg.norm(d)
-        e_hook = _quat_to_euler(data.xquat[self.ids.hook_body])
-        e_knob = _quat_to_euler(data.xquat[self.ids.handle_body])
-        e_diff = (e_hook - e_knob).at[0].set(0.0)
-        lever = jnp.where(world.handle == tasks_lib.LEVER, jnp.abs(self.lever_angle(data)), 0.0)
+        f = self.frames(qpos, world)
+        dist = jnp.linalg.norm(f.fingertip - f.target)
+        e_diff = (kinematics.euler_xyz(f.hook_rot) - kinematics.euler_xyz(f.handle_rot)).at[0].set(0.0)
+        lever = jnp.where(world.handle == tasks_lib.LEVER, jnp.abs(qpos[self.ids.handle_qpos]), 0.0)
         return (-w.distance * dist - w.log_distance * jnp.log(dist**2 + w.log_eps) - w.constant
-                - w.orientation * jnp.linalg.norm(e_diff) + w.door_angle * jnp.abs(self.door_angle(data))
+                - w.orientation * jnp.linalg.norm(e_diff) + w.door_angle * jnp.abs(qpos[self.ids.door_qpos])
                 - w.control * jnp.mean(action**2) + w.lever_angle * lever)
 
     # -- API --------------------------------------------------------------------------------------------
@@ -167,20 +185,11 @@ class DoorEnv:
     def step(self, state: EnvState, action) -> EnvState:
         """One policy step (physics.substeps physics steps with the action held)."""
         cfg = self.config
-        model = self.model_for(state.world)
         action = jnp.clip(action, -1.0, 1.0)
-        data = state.data.replace(ctrl=action)
-
-        def substep(d, _):
-            return mjx.step(model, d), None
-
-        data, _ = jax.lax.scan(substep, data, None, length=cfg.reward_substep)
-        reward = self.reward(data, state.world, action).astype(jnp.float32)
-        data, _ = jax.lax.scan(substep, data, None, length=cfg.physics.substeps - cfg.reward_substep)
-        data = mjx.kinematics(model, data)  # positions of the final state, for the observation
-
-        obs = self.observe(data)
-        ok = (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        data, q_reward, diverged = self._physics(state.data, state.world, action)
+        reward = self.reward(q_reward, state.world, action).astype(jnp.float32)
+        obs = self.observe(data.qpos, data.qvel, state.world)
+        ok = (~diverged & jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
               & jnp.all(jnp.abs(data.qvel) < cfg.max_qvel) & jnp.isfinite(reward) & jnp.all(jnp.isfinite(obs)))
         steps = state.steps + 1
         success = jnp.maximum(state.success, (jnp.abs(self.door_angle(data)) >= cfg.success_angle).astype(jnp.float32))
@@ -194,22 +203,43 @@ class DoorEnv:
         new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, fresh)
         metrics = {"door_angle": self.door_angle(new.data), "lever_angle": self.lever_angle(new.data),
                    "success": new.success, "nonfinite_resets": 1.0 - ok.astype(jnp.float32),
-                   "distance": jnp.linalg.norm(self.fingertip(new.data) - self.knob_target(new.data))}
+                   "distance": self.distance(new.data.qpos, new.world)}
         return new.replace(key=key, metrics=metrics)
+
+    def _physics(self, data, world, action):
+        """One policy step of physics: (new physics state, qpos at the reward substep, diverged flag)."""
+        cfg = self.config
+        if self.backend == "mujoco":
+            q_reward, qpos, qvel, diverged = self._cpu.step(world, data.qpos, data.qvel, action)
+            return CpuPhysics(qpos=qpos, qvel=qvel), q_reward, diverged
+        model = self.model_for(world)
+
+        def substep(d, _):
+            return mjx.step(model, d), None
+
+        data = data.replace(ctrl=action)
+        data, _ = jax.lax.scan(substep, data, None, length=cfg.reward_substep)
+        q_reward = data.qpos
+        data, _ = jax.lax.scan(substep, data, None, length=cfg.physics.substeps - cfg.reward_substep)
+        return data, q_reward, jnp.zeros((), bool)
 
     def _initial_state(self, key, world) -> EnvState:
         """Robot at its start pose plus the reference's noise, door and lever closed, zero velocity."""
         key, k_pos, k_roll = jax.random.split(key, 3)
-        model = self.model_for(world)
         n = self.config.reset_noise
         noise = jax.random.uniform(k_pos, (5,), minval=-n, maxval=n)
         roll = jax.random.uniform(k_roll, (), minval=0.0, maxval=3.13)
         qpos = jnp.zeros(self.mj_model.nq).at[:5].set(noise).at[5].set(roll)
-        data = mjx.forward(model, mjx.make_data(model).replace(qpos=qpos))
+        qvel = jnp.zeros(self.mj_model.nv)
+        if self.backend == "mujoco":
+            data = CpuPhysics(qpos=qpos, qvel=qvel)
+        else:
+            model = self.model_for(world)
+            data = mjx.forward(model, mjx.make_data(model).replace(qpos=qpos))
         zero = jnp.zeros(())
         metrics = {"door_angle": zero, "lever_angle": zero, "success": zero, "nonfinite_resets": zero,
-                   "distance": jnp.linalg.norm(self.fingertip(data) - self.knob_target(data))}
-        return EnvState(data=data, world=world, obs=self.observe(data), reward=zero, done=zero,
+                   "distance": self.distance(qpos, world)}
+        return EnvState(data=data, world=world, obs=self.observe(qpos, qvel, world), reward=zero, done=zero,
                         steps=jnp.zeros((), jnp.int32), success=zero, key=key, metrics=metrics)
 
     def auto_reset_step(self, state: EnvState, action, task) -> tuple[EnvState, jax.Array]:

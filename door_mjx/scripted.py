@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from door_mjx import scene as scene_lib
 from door_mjx import tasks as tasks_lib
 
 FINGER_ROOT = jnp.array([-0.155, 0.0, 0.0])  # where the finger leaves the hook bar, hook frame
@@ -42,8 +41,9 @@ def scripted_action(env, state, script: ScriptState, clear_margin: float = 0.03,
     is_lever = w.handle == tasks_lib.LEVER
     door_angle = d.qpos[ids.door_qpos]
     lever_angle = d.qpos[ids.handle_qpos]
-    door_rot = d.xmat[ids.door_body]  # door frame: x out of the closed door toward the robot, z up
-    origin = d.xpos[ids.handle_body]  # lever pivot on the door's front face
+    f = env.frames(d.qpos, w)
+    door_rot = f.door_rot  # door frame: x out of the closed door toward the robot, z up
+    origin = f.handle_pos  # lever pivot on the door's front face
     s = w.hinge_side
 
     # Targets for the finger root, in the door frame at the handle's origin.
@@ -62,9 +62,8 @@ def scripted_action(env, state, script: ScriptState, clear_margin: float = 0.03,
     # Hook orientation target and the body position that puts the finger root on its target.
     yaw_t, pitch_t, roll_t = door_angle, 0.0, 0.02
     body_target = target_root - _yaw_rot(yaw_t) @ FINGER_ROOT
-    body_start = jnp.array(scene_lib.ROBOT_START)
-    pos = body_start + d.qpos[:3]
-    root = pos + d.xmat[ids.hook_body] @ FINGER_ROOT
+    pos = f.hook_pos
+    root = pos + f.hook_rot @ FINGER_ROOT
 
     kp, kd, kpr, kdr = 8.0, 4.0, 5.0, 3.0
     lin = kp * (body_target - pos) - kd * d.qvel[:3]

@@ -4,7 +4,9 @@
 
 MJX: `jax.vmap(env.step)` inside a jitted `lax.scan` of `--steps` policy steps with random actions, each env
 on its own world (its task cycling through the six). MuJoCo C: `mujoco.rollout` with 2 threads over per-env
-MjModels written from the same worlds, the same actions held for the same substeps. Policy steps/s are the
+MjModels written from the same worlds, the same actions held for the same substeps. The CPU backend: the
+env itself with `backend="mujoco"` (MuJoCo C called through `jax.pure_callback` from inside the same jitted,
+vmapped scan, observation and reward included). Policy steps/s are the
 median of `--repeats` timed calls after one warm-up call; compile time is the first call's time minus a
 timed call. The last line is a JSON object.
 """
@@ -39,9 +41,10 @@ def main(argv=None):
     from mujoco import rollout
 
     from door_mjx import scene
-    from door_mjx.env import ACTION_DIM, DoorEnv
+    from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
 
-    env = DoorEnv()
+    env = DoorEnv(EnvConfig(backend="mjx"))
+    cpu_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads))
     sub = env.config.physics.substeps
     slots = scene.contact_slots(env.base_model)
     print(f"device: {jax.devices()[0].device_kind}; contact slots: {slots}; policy step = {sub} x "
@@ -73,6 +76,16 @@ def main(argv=None):
         mjx_t, compile_s = time_calls(lambda: jax.block_until_ready(run(states, actions)))
         mjx_rate = b * args.steps / mjx_t
 
+        c_states = jax.jit(jax.vmap(cpu_env.reset, in_axes=(0, 0, 0)))(
+            jax.random.split(jax.random.PRNGKey(0), b), tasks, jnp.arange(b))
+
+        @jax.jit
+        def run_cpu(s, acts):
+            return jax.lax.scan(lambda s, a: (jax.vmap(cpu_env.step)(s, a), None), s, acts)[0]
+
+        cb_t, cb_compile = time_calls(lambda: jax.block_until_ready(run_cpu(c_states, actions)))
+        cb_rate = b * args.steps / cb_t
+
         # MuJoCo C: the same worlds written into per-env models, the same held actions.
         worlds = jax.tree.map(np.asarray, states.world)
         models = []
@@ -91,10 +104,10 @@ def main(argv=None):
         ctrl = np.repeat(np.asarray(actions).transpose(1, 0, 2), sub, axis=1).astype(np.float64)
         c_t, _ = time_calls(lambda: rollout.rollout(models, datas, init, ctrl, persistent_pool=True))
         c_rate = b * args.steps / c_t
-        results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s)
-        print(f"batch {b:5d}: MJX {mjx_rate:9.0f} policy steps/s (compile {compile_s:5.1f} s) | MuJoCo C "
-              f"({args.threads} threads) {c_rate:9.0f} policy steps/s | C / MJX {c_rate / mjx_rate:6.1f}x",
-              flush=True)
+        results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s, cb=cb_rate, cb_compile=cb_compile)
+        print(f"batch {b:5d}: MJX {mjx_rate:8.0f} policy steps/s (compile {compile_s:5.1f} s) | raw MuJoCo C "
+              f"({args.threads} threads) {c_rate:8.0f} ({c_rate / mjx_rate:5.1f}x) | CPU backend in the scan "
+              f"{cb_rate:8.0f} ({cb_rate / mjx_rate:5.1f}x MJX, compile {cb_compile:4.1f} s)", flush=True)
 
     r = results[args.train_batch]
     print(json.dumps({
@@ -105,10 +118,14 @@ def main(argv=None):
         "mujoco_c_over_mjx": round(r["c"] / r["mjx"], 2),
         "contact_slots": slots,
         "compile_s": round(r["compile_s"], 2),
+        "cpu_backend_policy_steps_per_s": round(r["cb"], 1),
+        "cpu_backend_over_mjx": round(r["cb"] / r["mjx"], 2),
+        "cpu_backend_compile_s": round(r["cb_compile"], 2),
         "substeps": sub,
         "timestep": env.config.physics.timestep,
         "threads": args.threads,
-        "by_batch": {str(k): {"mjx": round(v["mjx"], 1), "mujoco_c": round(v["c"], 1)} for k, v in results.items()},
+        "by_batch": {str(k): {"mjx": round(v["mjx"], 1), "mujoco_c": round(v["c"], 1), "cpu_backend": round(v["cb"], 1)}
+                     for k, v in results.items()},
     }))
 
 

@@ -244,3 +244,36 @@ def test_brax_compat_shim_replicates():
     ensure_brax_compat()
     rep = jax.device_put_replicated({"a": jnp.arange(3.0)}, jax.local_devices()[:1])
     assert rep["a"].shape == (1, 3) and float(rep["a"][0, 2]) == 2.0
+
+
+@pytest.fixture(scope="module")
+def cpu_env():
+    return DoorEnv(EnvConfig(backend="mujoco"))
+
+
+def test_backend_parity_contact_free(env, batched, cpu_env):
+    """Hook moving in free space, away from the door: the same trajectory on MJX and MuJoCo C."""
+    reset, step = batched
+    c_reset, c_step = jax.jit(jax.vmap(cpu_env.reset, in_axes=(0, 0, 0))), jax.jit(jax.vmap(cpu_env.step))
+    keys = jax.random.split(jax.random.PRNGKey(5), 6)
+    s_m, s_c = reset(keys, ALL_TASKS, jnp.arange(6)), c_reset(keys, ALL_TASKS, jnp.arange(6))
+    rng = np.random.default_rng(1)
+    for _ in range(8):
+        a = rng.uniform(-1, 1, (6, ACTION_DIM)).astype(np.float32)
+        a[:, 0] = np.abs(a[:, 0])  # +x: away from the door, so nothing touches
+        s_m, s_c = step(s_m, jnp.asarray(a)), c_step(s_c, jnp.asarray(a))
+        np.testing.assert_allclose(np.asarray(s_c.data.qpos), np.asarray(s_m.data.qpos), atol=2e-3)
+        np.testing.assert_allclose(np.asarray(s_c.reward), np.asarray(s_m.reward), rtol=1e-3, atol=1e-2)
+    np.testing.assert_allclose(np.asarray(s_c.obs), np.asarray(s_m.obs), atol=5e-3)
+
+
+def test_backend_parity_scripted_contact_rich(scripted_runs, cpu_env):
+    """The scripted opener (hooking, pressing, pulling, pushing) has the same outcome on both backends."""
+    task_ids, keys, idx, out = scripted_runs
+    run = jax.jit(jax.vmap(lambda k, t, i, p: scripted.scripted_episode(cpu_env, k, t, i, p)))
+    for press in (True, False):
+        state_m, trace_m = out[press]
+        state_c, trace_c = run(keys, task_ids, idx, jnp.full(task_ids.shape, press))
+        np.testing.assert_array_equal(np.asarray(state_c.success), np.asarray(state_m.success))
+        a_c, a_m = np.asarray(trace_c["door_angle"]), np.asarray(trace_m["door_angle"])
+        assert np.median(np.abs(a_c - a_m)) < 0.02, np.median(np.abs(a_c - a_m))

@@ -1,0 +1,90 @@
+"""The MuJoCo C backend (door_mjx.cpu_backend) and the closed-form kinematics both backends share.
+
+Parity with MJX (a contact-free segment, and contact-rich scripted episodes of every task) lives in
+test_env.py, where the MJX programs are already compiled.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from door_mjx import kinematics, scene, worlds
+from door_mjx.env import ACTION_DIM, CpuPhysics, DoorEnv, EnvConfig
+
+ALL_TASKS = jnp.arange(6)
+
+
+@pytest.fixture(scope="module")
+def cenv():
+    return DoorEnv(EnvConfig(backend="mujoco"))
+
+
+@pytest.fixture(scope="module")
+def cbatched(cenv):
+    return jax.jit(jax.vmap(cenv.reset, in_axes=(0, 0, 0))), jax.jit(jax.vmap(cenv.step))
+
+
+def test_auto_backend_is_mujoco_on_cpu():
+    assert jax.default_backend() != "cpu" or EnvConfig().resolved_backend() == "mujoco"
+    with pytest.raises(ValueError):
+        EnvConfig(backend="warp")
+    with pytest.raises(ValueError):
+        EnvConfig(threads=-1)
+
+
+def test_kinematics_match_mujoco(cenv):
+    rng = np.random.default_rng(0)
+    ids = cenv.ids
+    for task in range(6):
+        w = jax.tree.map(np.asarray, worlds.sample_world(task, 5, 0))
+        m = scene.apply_world_mujoco(cenv.mj_model.__copy__(), w, ids, cenv.config.physics)
+        d = mujoco.MjData(m)
+        for _ in range(3):
+            q = np.concatenate([rng.uniform(-0.3, 0.3, 5), rng.uniform(0, 3.1, 1), rng.uniform(-1, 1, 2)])
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            f = kinematics.frames(jnp.asarray(q, jnp.float32), w, ids, cenv.config.physics)
+            np.testing.assert_allclose(f.fingertip, d.site_xpos[ids.fingertip_site], atol=2e-5)
+            np.testing.assert_allclose(f.target, d.site_xpos[ids.target_site], atol=2e-5)
+            np.testing.assert_allclose(f.handle_pos, d.xpos[ids.handle_body], atol=2e-5)
+            np.testing.assert_allclose(f.hook_rot, d.xmat[ids.hook_body].reshape(3, 3), atol=2e-5)
+            np.testing.assert_allclose(f.handle_rot, d.xmat[ids.handle_body].reshape(3, 3), atol=2e-5)
+
+
+def test_shapes_determinism_and_nested_vmap(cenv, cbatched):
+    reset, step = cbatched
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    s = reset(keys, ALL_TASKS, jnp.arange(6))
+    assert isinstance(s.data, CpuPhysics) and s.obs.shape == (6, 15)
+    a = jnp.full((6, ACTION_DIM), -0.5)
+    s1, s2 = step(s, a), step(s, a)
+    np.testing.assert_array_equal(np.asarray(s1.obs), np.asarray(s2.obs))
+    assert np.all(np.isfinite(np.asarray(s1.reward)))
+    # seeds x envs: a nested vmap flattens to one host call and gives the same numbers as the flat batch
+    s_nested = jax.tree.map(lambda x: x.reshape(2, 3, *x.shape[1:]), s)
+    n1 = jax.jit(jax.vmap(jax.vmap(cenv.step)))(s_nested, a.reshape(2, 3, ACTION_DIM))
+    np.testing.assert_allclose(np.asarray(n1.obs).reshape(6, -1), np.asarray(s1.obs), atol=1e-6)
+
+
+def test_worlds_change_at_reset_are_written(cenv, cbatched):
+    """A slot's MjModel follows its env's world: resetting onto another task changes the dynamics."""
+    reset, step = cbatched
+    keys = jax.random.split(jax.random.PRNGKey(4), 6)
+    a = jnp.zeros((6, ACTION_DIM))
+    s_a = step(reset(keys, ALL_TASKS, jnp.arange(6)), a)
+    s_b = step(reset(keys, (ALL_TASKS + 1) % 6, jnp.arange(6)), a)
+    s_a2 = step(reset(keys, ALL_TASKS, jnp.arange(6)), a)
+    np.testing.assert_array_equal(np.asarray(s_a.obs), np.asarray(s_a2.obs))
+    assert not np.allclose(np.asarray(s_a.obs), np.asarray(s_b.obs))
+
+
+def test_nonfinite_state_is_reset_and_counted_on_cpu_backend(cbatched):
+    reset, step = cbatched
+    s = reset(jax.random.split(jax.random.PRNGKey(3), 6), ALL_TASKS, jnp.arange(6))
+    s = s.replace(data=s.data.replace(qvel=s.data.qvel.at[4, 1].set(jnp.nan)))
+    s2 = step(s, jnp.zeros((6, ACTION_DIM)))
+    counts = np.asarray(s2.metrics["nonfinite_resets"])
+    assert counts[4] == 1 and counts.sum() == 1
+    assert np.all(np.isfinite(np.asarray(s2.obs))) and np.all(np.isfinite(np.asarray(s2.data.qvel)))
