@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
+    p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
+                   help="physics: MJX-JAX, or MuJoCo C inside the compiled program; auto = mujoco on CPU, mjx on GPU")
+    p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: all cores)")
     p.add_argument("--per-task-eval", choices=("own", "current"), default="current",
                    help="ppo/hnppo-fresh: evaluate earlier tasks with the current agent (default) or their own")
     p.add_argument("--compile-cache", default=os.environ.get("HNPPO_JAX_CACHE"),
@@ -153,6 +156,11 @@ def build_config(args, parser):
         env_kw = {}
         if args.world_seed is not None:
             env_kw["world_seed"] = args.world_seed
+        if args.threads < 0:
+            parser.error(f"--threads must be >= 0, got {args.threads}")
+        # Record the concrete backend in the study (a resumed study keeps its physics).
+        env_kw["backend"] = EnvConfig(backend=args.backend).resolved_backend()
+        env_kw["threads"] = args.threads
         env = EnvConfig(episode_length=pick(args.episode_length, pre.episode_length), **env_kw)
         hn_default, ppo_default = HNPPOConfig(), PPOAgentConfig()
         hn_loss = dataclasses.replace(
@@ -508,9 +516,12 @@ def main(argv=None) -> dict:
     config = build_config(args, parser)
     record = config_record(config, args)
     _check_out(args.out, record, args.resume, parser)
-    if args.compile_cache:
-        import jax
+    import jax
 
+    # XLA:CPU with asynchronous dispatch was seen to leave a device_get waiting forever on a chunk's results
+    # (all worker threads idle); the host waits for every chunk anyway, so run programs synchronously.
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    if args.compile_cache:
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     log = (lambda *a, **k: None) if args.quiet else functools.partial(print, flush=True)

@@ -1,12 +1,11 @@
-"""Test session setup: a per-session persistent JAX compilation cache, so identical programs (the env step
-inside several trainer/eval programs, the same program built by several tests) compile once.
-"""
+"""Test session setup.
 
-import tempfile
+Synchronous CPU dispatch: with asynchronous dispatch, XLA:CPU (jax 0.10.2) sometimes left a
+`device_get` waiting forever on the trainer's chunk and evaluation results with every worker thread idle
+(seen twice in the trainer tests on 2 cores); executing each program to completion before the next avoids
+it and costs nothing measurable here, where the host waits for every result anyway.
+"""
 
 import jax
 
-_CACHE_DIR = tempfile.mkdtemp(prefix="hnppo_jax_test_cache_")
-jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+jax.config.update("jax_cpu_enable_async_dispatch", False)

@@ -30,20 +30,8 @@ def _numbers(results):
     return {k: v for k, v in results.items() if k != "wall_time_s"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _fast_compile():
-    """Lower XLA's backend optimizations for this module: on tiny budgets the compile (30-80 s per env
-    program on 2 cores) dominates and the optimized code's speed does not matter. Restored afterwards."""
-    import jax
-
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
-
-
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, _fast_compile):
+def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     outs = {}
     for m in METHODS:
