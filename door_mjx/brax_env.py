@@ -31,7 +31,7 @@ class BraxDoorEnv(brax_base.Env):
 
     @property
     def backend(self) -> str:
-        return "mjx"
+        return self.door.backend
 
     def _wrap(self, s, info) -> brax_base.State:
         metrics = {"reward": s.reward, "success": s.success, "door_angle": jnp.abs(s.metrics["door_angle"]),

@@ -18,6 +18,8 @@ def main(argv=None):
     p.add_argument("--tasks", default="0,1,2,3,4,5", help="comma-separated task ids")
     p.add_argument("--seed", type=int, default=0, help="episode key seed (reset noise)")
     p.add_argument("--no-press", action="store_true", help="never press the lever (latch check)")
+    p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
+                   help="physics backend (auto: MuJoCo C on CPU, MJX elsewhere)")
     args = p.parse_args(argv)
     from door_mjx.tasks import check_task_id
     tasks = [check_task_id(int(t)) for t in args.tasks.split(",")]
@@ -29,9 +31,10 @@ def main(argv=None):
     import numpy as np
 
     from door_mjx import scripted, worlds
-    from door_mjx.env import DoorEnv
+    from door_mjx.env import DoorEnv, EnvConfig
 
-    env = DoorEnv()
+    env = DoorEnv(EnvConfig(backend=args.backend))
+    print(f"backend: {env.backend}", flush=True)
     run = jax.jit(jax.vmap(lambda k, t, i: scripted.scripted_episode(env, k, t, i, not args.no_press)[0].success,
                            in_axes=(0, None, 0)))
     result = {}

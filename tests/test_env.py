@@ -21,7 +21,8 @@ ALL_TASKS = jnp.arange(6)
 
 @pytest.fixture(scope="module")
 def env():
-    return DoorEnv()
+    """The MJX-JAX backend: the scene's definition (the MuJoCo C backend is compared against it below)."""
+    return DoorEnv(EnvConfig(backend="mjx"))
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +178,7 @@ def test_fidelity_fast_timestep_against_1ms(scripted_runs):
     """The scripted controls of 10 ms x 8 episodes, replayed at 1 ms x 80: same outcome, close angles."""
     task_ids, keys, idx, out = scripted_runs
     state, trace = out[True]
-    fine = DoorEnv(EnvConfig(physics=scene.PhysicsConfig(timestep=0.001, substeps=80)))
+    fine = DoorEnv(EnvConfig(physics=scene.PhysicsConfig(timestep=0.001, substeps=80), backend="mjx"))
 
     def replay(key, task, i, acts):
         def body(s, a):
