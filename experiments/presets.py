@@ -34,10 +34,11 @@ PAPER = Preset(
 # 786,432), a 100-world evaluation every 6 updates. Cost estimate, see CPU_COST below.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(24, 24, 24, 24, 48, 48),
              epochs=4, minibatches=16, eval_every=6, eval_worlds=100,
-             doc="Measured (2 shared cores, hnppo, 1 seed): one update + one 100-world eval = 27-30 s "
-                 "(`run_cl --method hnppo --tasks 0 --seeds 1 --preset cpu --updates-per-task 3 --eval-every 1`), "
-                 "i.e. ~16 s per update and ~12 s per eval; 216 updates + 66 evals for tasks 0-5 = ~4,300 s "
-                 "(~1.2 h) plus ~2.5 min compile; under 3 h even at 2x contention.")
+             doc="Measured on 2 cores with the MuJoCo C backend (the CPU default), 1 seed, after compile: HN-PPO "
+                 "1,607 and PPO 15,199 policy steps/s including updates and evaluation (progress lines of "
+                 "`run_cl --method hnppo|ppo --tasks 0 --seeds 1 --preset cpu --updates-per-task 12 --eval-every 6`). "
+                 "HN-PPO is bound by its 7.4M-parameter update; tasks 0-5 = 216 updates x 16,384 = 3.5M policy "
+                 "steps, about 37 min plus compile.")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
