@@ -246,7 +246,9 @@ class DoorEnv:
         """`step`, then start a new training episode (new world) where the episode ended.
 
         Returns the new state and the observation that ended the episode (the bootstrap input for a
-        time-limit truncation), which the reset replaces in `state.obs`."""
+        time-limit truncation), which the reset replaces in `state.obs`. `reward`, `done` and `metrics`
+        (success included) describe the step taken, so an ended episode's success is `metrics["success"]`;
+        `state.success` already belongs to the new episode."""
         new = self.step(state, action)
         key, k = jax.random.split(new.key)
         fresh = self.reset(k, task)

@@ -280,7 +280,7 @@ def make_train_chunk(config: TrainConfig, env: DoorEnv | None = None) -> Callabl
                                                   config.reward_clip)
             tr = Transition(obs=obs, action=action, log_prob=log_prob, value=value, reward=reward,
                             raw_reward=env_state.reward, done=done, final_obs=final_obs,
-                            success=env_state.success, nonfinite_resets=env_state.metrics["nonfinite_resets"])
+                            success=env_state.metrics["success"], nonfinite_resets=env_state.metrics["nonfinite_resets"])
             return (env_state, rn, key), tr
 
         (env_state, rn, key), traj = jax.lax.scan(

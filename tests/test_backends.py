@@ -88,3 +88,13 @@ def test_nonfinite_state_is_reset_and_counted_on_cpu_backend(cbatched):
     counts = np.asarray(s2.metrics["nonfinite_resets"])
     assert counts[4] == 1 and counts.sum() == 1
     assert np.all(np.isfinite(np.asarray(s2.obs))) and np.all(np.isfinite(np.asarray(s2.data.qvel)))
+
+
+def test_auto_reset_reports_the_ended_episode(cenv):
+    """At a time limit the new episode starts, but the step's metrics still describe the one that ended."""
+    s = cenv.reset(jax.random.PRNGKey(0), 0, 0)
+    s = s.replace(steps=jnp.asarray(cenv.config.episode_length - 1, jnp.int32), success=jnp.ones(()))
+    new, final_obs = jax.jit(cenv.auto_reset_step, static_argnums=2)(s, jnp.zeros(ACTION_DIM), 0)
+    assert float(new.done) == 1.0 and float(new.metrics["success"]) == 1.0
+    assert float(new.success) == 0.0 and int(new.steps) == 0
+    assert not np.allclose(np.asarray(final_obs), np.asarray(new.obs))
