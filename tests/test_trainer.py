@@ -149,3 +149,18 @@ def test_out_with_other_study(runs, capsys):
         _run(out, "hnppo")  # the same study without --resume
     assert "pass --resume" in capsys.readouterr().err
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
+
+
+def test_report_renders_tables_from_results(runs, tmp_path):
+    from experiments import report
+
+    root, outs = runs
+    md, png = tmp_path / "RESULTS.md", tmp_path / "curves.png"
+    text = report.main([str(outs["hnppo"]), str(outs["ppo"]), "--out", str(md), "--plot", str(png)])
+    assert md.read_text() == text and png.stat().st_size > 1000
+    r = _load(outs["hnppo"])
+    acc = np.mean([cl_metrics(m)["accuracy"] for m in r["accuracy_matrix"]])
+    assert f"{acc:.3f} +- " in text and "(0.81)" in text  # ours next to the paper's A for HN-PPO
+    assert text.count("| hnppo `") == 2 and text.count("| ppo `") == 2
+    with pytest.raises(SystemExit, match="results.json not found"):
+        report.main([str(tmp_path / "nothing")])
