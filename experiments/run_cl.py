@@ -5,7 +5,7 @@
 Seeds are vmapped in one program. Per task: an agent/env start, then ``updates // eval_every`` calls of one
 compiled chunk program (``eval_every`` PPO updates), each followed by a held-out evaluation (the learning
 curve) and a progress line; after the task, row i of the accuracy matrix R and a checkpoint
-(``checkpoints/after_task_<i>.msgpack``, flax.serialization msgpack of the agent states and progress).
+(``checkpoints/after_task_<i>/``, an orbax checkpoint of the agent states, and ``after_task_<i>.progress.json``).
 ``--resume`` continues after the last finished task and ends with the same numbers as an uninterrupted run.
 
 R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j);
@@ -259,32 +259,43 @@ def _agent_programs(config):
 
 
 def _save_checkpoint(path: Path, agents, actors: dict, progress: dict) -> None:
+    """An orbax checkpoint of the agent states and per-task actors (`path/`), then the host-side progress
+    (`path.progress.json`, written atomically last: a checkpoint counts only once both exist)."""
     import jax
+    import orbax.checkpoint as ocp
     from flax import serialization
 
     tree = {"agents": serialization.to_state_dict(jax.device_get(agents)),
-            "actors": {str(k): serialization.to_state_dict(jax.device_get(v)) for k, v in actors.items()},
-            "progress": json.dumps(progress)}
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(serialization.msgpack_serialize(tree))
-    os.replace(tmp, path)
+            "actors": {str(k): serialization.to_state_dict(jax.device_get(v)) for k, v in actors.items()}}
+    ocp.PyTreeCheckpointer().save(path.absolute(), tree, force=True)
+    tmp = path.with_suffix(".progress.tmp")
+    tmp.write_text(json.dumps(progress))
+    os.replace(tmp, _progress_path(path))
+
+
+def _progress_path(path: Path) -> Path:
+    return path.with_suffix(".progress.json")
 
 
 def _load_checkpoint(path: Path, agents_template, actor_template):
+    import jax
     import jax.numpy as jnp
+    import orbax.checkpoint as ocp
     from flax import serialization
 
-    tree = serialization.msgpack_restore(path.read_bytes())
+    tree = ocp.PyTreeCheckpointer().restore(path.absolute())
+    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     agents = serialization.from_state_dict(agents_template, tree["agents"])
-    to_jnp = lambda t: __import__("jax").tree_util.tree_map(jnp.asarray, t)
     actors = {int(k): to_jnp(serialization.from_state_dict(actor_template, v)) for k, v in tree["actors"].items()}
-    return to_jnp(agents), actors, json.loads(tree["progress"])
+    return to_jnp(agents), actors, json.loads(_progress_path(path).read_text())
 
 
 def _last_checkpoint(out: Path):
-    ck = sorted((out / "checkpoints").glob("after_task_*.msgpack"),
-                key=lambda p: int(p.stem.rsplit("_", 1)[1])) if (out / "checkpoints").is_dir() else []
-    return ck[-1] if ck else None
+    folder = out / "checkpoints"
+    done = [p for p in folder.glob("after_task_*") if p.is_dir() and _progress_path(p).is_file()] \
+        if folder.is_dir() else []
+    done.sort(key=lambda p: int(p.name.rsplit("_", 1)[1]))
+    return done[-1] if done else None
 
 
 # --------------------------------------------------------------------------------------------- outputs
@@ -498,7 +509,7 @@ def run(config, args, log=print) -> dict:
         progress["nonfinite_resets"].append(nf_resets.tolist())
         progress["done_tasks"] = pos + 1
         progress["wall_time_s"] = time.time() - t_start
-        _save_checkpoint(out / "checkpoints" / f"after_task_{pos}.msgpack", agents, actors, progress)
+        _save_checkpoint(out / "checkpoints" / f"after_task_{pos}", agents, actors, progress)
         log(f"[{args.method}] task {task} done: R row {np.round(row, 3).tolist()} ({_fmt_time(progress['wall_time_s'])})")
         if args.stop_after_task is not None and pos >= args.stop_after_task:
             log(f"[{args.method}] stopping after task position {pos} (--stop-after-task)")

@@ -62,8 +62,10 @@ def test_smoke_results(runs, method):
     assert np.asarray(r["nonfinite_resets"]).shape == (2, 2)
     assert r["wall_time_s"] > 0
     for f in ("curves.csv", "curves.png", "accuracy_matrix.png", "study.json",
-              "checkpoints/after_task_0.msgpack", "checkpoints/after_task_1.msgpack"):
+              "checkpoints/after_task_0.progress.json", "checkpoints/after_task_1.progress.json"):
         assert (out / f).is_file(), f
+    for f in ("checkpoints/after_task_0", "checkpoints/after_task_1"):  # orbax checkpoint folders
+        assert (out / f / "_CHECKPOINT_METADATA").is_file(), f
     assert len((out / "curves.csv").read_text().strip().splitlines()) == 1 + 2 * 2 * 2
 
 
@@ -101,7 +103,8 @@ def test_resume_equals_uninterrupted(runs, method):
     out = root / f"{method}-resumed"
     res = _run(out, method, "--stop-after-task", "0")
     assert res["stopped"] and not (out / "results.json").exists()
-    assert (out / "checkpoints/after_task_0.msgpack").is_file()
+    assert (out / "checkpoints/after_task_0/_CHECKPOINT_METADATA").is_file()
+    assert not (out / "checkpoints/after_task_1").exists()
     _run(out, method, "--resume")
     assert _numbers(_load(out)) == _numbers(_load(outs[method]))
 
