@@ -167,3 +167,28 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     assert text.count("| hnppo `") == 2 and text.count("| ppo `") == 2
     with pytest.raises(SystemExit, match="results.json not found"):
         report.main([str(tmp_path / "nothing")])
+
+
+def test_make_train_task_one_program_for_every_task():
+    """The whole-task function: one lax.scan, jitted once, reused for two task ids, seeds vmapped."""
+    import jax
+
+    from door_mjx.env import EnvConfig
+    from hnppo_jax.hnppo import HNPPOConfig
+    from hnppo_jax.train import TrainConfig, make_agent, make_train_task
+
+    cfg = TrainConfig(method="hnppo-fc", env=EnvConfig(episode_length=8, backend="mujoco"),
+                      hnppo=HNPPOConfig(hypernet_hidden=(16, 16)), num_envs=4, rollout_steps=8,
+                      updates_per_task=2, epochs=1, minibatches=2, eval_every=1, eval_worlds=2)
+    train_task = jax.jit(jax.vmap(make_train_task(cfg), in_axes=(0, None, 0)))
+    agent = make_agent(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    states = jax.vmap(agent.init)(keys)
+    s1, m1 = train_task(states, 0, keys)
+    s2, m2 = train_task(s1, 1, keys)
+    assert train_task._cache_size() == 1  # the task id is data: no recompile for task 1
+    assert np.asarray(m1["eval"]["success"]).shape == (2, 2)  # [seeds, evaluation periods]
+    emb0, emb1 = np.asarray(s1.embeddings), np.asarray(s2.embeddings)
+    np.testing.assert_array_equal(emb1[:, 0], emb0[:, 0])  # task 1 never moves task 0's embedding
+    assert not np.allclose(emb1[:, 1], emb0[:, 1])  # ... and trains its own
+    assert not np.allclose(np.asarray(m1["train"]["loss"])[0], np.asarray(m1["train"]["loss"])[1])  # seeds differ
