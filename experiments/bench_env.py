@@ -1,6 +1,6 @@
 """Env throughput: the vmapped MJX env against MuJoCo C on the same model, timestep and substeps.
 
-    python -m experiments.bench_env [--batches 64,256,1024] [--train-batch 256] [--steps 16] [--repeats 3]
+    python -m experiments.bench_env [--batches 64,128,256,1024] [--train-batch 128] [--steps 16] [--repeats 3]
 
 MJX: `jax.vmap(env.step)` inside a jitted `lax.scan` of `--steps` policy steps with random actions, each env
 on its own world (its task cycling through the six). MuJoCo C: `mujoco.rollout` with 2 threads over per-env
@@ -22,8 +22,8 @@ import time
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batches", default="64,256,1024")
-    p.add_argument("--train-batch", type=int, default=256, help="the batch reported in the JSON line")
+    p.add_argument("--batches", default="64,128,256,1024")
+    p.add_argument("--train-batch", type=int, default=128, help="the batch reported in the JSON line (the cpu preset trains 128 envs)")
     p.add_argument("--steps", type=int, default=16, help="policy steps per timed call")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=os.cpu_count() or 2)
