@@ -529,8 +529,9 @@ def main(argv=None) -> dict:
     _check_out(args.out, record, args.resume, parser)
     import jax
 
-    # XLA:CPU with asynchronous dispatch was seen to leave a device_get waiting forever on a chunk's results
-    # (all worker threads idle); the host waits for every chunk anyway, so run programs synchronously.
+    # The host waits for every chunk anyway: run programs synchronously, one at a time. (The hang once
+    # blamed on async dispatch was a batched LAPACK QR deadlocking the 2-thread pool; see
+    # hnppo_jax.networks.orthogonal.)
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     if args.compile_cache:
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))

@@ -182,6 +182,28 @@ def gaussian_sample(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.
 # --------------------------------------------------------------------------------------------- init
 
 
+def orthogonal(key: jax.Array, shape: tuple[int, int], gain: float = 1.0) -> jax.Array:
+    """A random orthogonal matrix (Haar, as QR with the sign fix) times ``gain``, without LAPACK.
+
+    Why not ``jax.nn.initializers.orthogonal``: its QR is a LAPACK custom call that, batched under
+    ``vmap`` (seeds), splits its batch over XLA:CPU's intra-op thread pool and waits on it; two such calls
+    running at once on a 2-thread pool each hold a thread and wait for the other forever (seen as a hang of
+    the trainer on 2 cores). Modified Gram-Schmidt in plain jnp has no such call and vmaps cleanly.
+    """
+    rows, cols = shape
+    n, k = max(rows, cols), min(rows, cols)
+    a = jax.random.normal(key, (n, k), jnp.float32)
+
+    def step(j, q):
+        v = a[:, j] - q @ (q.T @ a[:, j])  # q's columns >= j are still zero
+        v = v - q @ (q.T @ v)  # re-orthogonalize once for float32 accuracy
+        return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+    q = jax.lax.fori_loop(0, k, step, jnp.zeros((n, k), jnp.float32))
+    q = q if rows >= cols else q.T
+    return gain * q
+
+
 def _orthogonal_mlp(key: jax.Array, in_dim: int, hidden: tuple[int, ...], out_dim: int, out_name: str,
                     hidden_gain: float, out_gain: float) -> Params:
     layers = _mlp_layer_shapes(in_dim, hidden, out_dim, out_name)
@@ -190,7 +212,7 @@ def _orthogonal_mlp(key: jax.Array, in_dim: int, hidden: tuple[int, ...], out_di
     for k, (name, fan_out, fan_in) in zip(keys, layers):
         gain = out_gain if name == out_name else hidden_gain
         params[name] = {
-            "weight": jax.nn.initializers.orthogonal(scale=gain)(k, (fan_out, fan_in), jnp.float32),
+            "weight": orthogonal(k, (fan_out, fan_in), gain),
             "bias": jnp.zeros((fan_out,), jnp.float32),
         }
     return params

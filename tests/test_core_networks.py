@@ -156,3 +156,24 @@ def test_embeddings_standard_normal():
     e = np.asarray(init_embeddings(jax.random.PRNGKey(0), 500, 8))
     assert e.shape == (500, 8)
     assert abs(e.mean()) < 0.05 and abs(e.std() - 1.0) < 0.05
+
+
+def test_orthogonal_init_without_lapack_is_orthogonal_and_vmaps():
+    import jax
+    import numpy as np
+
+    from hnppo_jax.networks import orthogonal
+
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    for shape in [(64, 15), (15, 64), (64, 64), (1, 64)]:
+        w = np.asarray(jax.jit(jax.vmap(lambda k, s=shape: orthogonal(k, s, 2.0)))(keys))
+        assert w.shape == (4, *shape)
+        g = np.einsum("bij,bkj->bik", w, w) if shape[0] <= shape[1] else np.einsum("bji,bjk->bik", w, w)
+        np.testing.assert_allclose(g, np.broadcast_to(4 * np.eye(min(shape)), g.shape), atol=1e-4)
+        assert not np.allclose(w[0], w[1])  # each seed its own matrix
+    import re
+
+    jaxpr = str(jax.make_jaxpr(jax.vmap(lambda k: orthogonal(k, (64, 64))))(keys))
+    assert not re.search(r"\b(qr|householder_product|geqrf)\b", jaxpr)  # no LAPACK QR in the program
+    qr_jaxpr = str(jax.make_jaxpr(jax.vmap(lambda k: jax.nn.initializers.orthogonal()(k, (64, 64))))(keys))
+    assert re.search(r"\b(qr|householder_product|geqrf)\b", qr_jaxpr)  # ... which the check would see
