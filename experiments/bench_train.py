@@ -1,0 +1,726 @@
+"""Training throughput: env against full training, the iteration's split, compiles, seeds, and brax's PPO.
+
+    python -m experiments.bench_train [--preset cpu] [--method hnppo] [--repeats 3] [--brax-steps 1179648]
+
+The config is the one ``python -m experiments.run_cl --preset P --method M`` trains (the same
+``build_parser``/``build_config``, with the same overrides), and the programs are run_cl's own builders
+(fresh instances, so that their compilations can be counted). Phases, in order:
+
+1. **Six-task study**: run_cl's per-task start and chunk loop for task ids 0..5 at positions (slots)
+   0..5: one chunk of ``eval_every`` updates, then the per-slot actor and the held-out evaluation, as run_cl's
+   progress lines do. The chunk is compiled ahead of time (``lower().compile()``, which the later calls
+   reuse); every compilation during the phase is counted from jax.monitoring's compile events (per program)
+   and timed (tracing + lowering + XLA compile): ``compiles_for_six_tasks`` is the chunk program's count,
+   ``compile_s`` the whole study's compile time. Task 0 runs ``--repeats`` chunks: their medians give
+   ``train_policy_steps_per_s`` (``eval_every * num_envs * rollout_steps`` policy steps per chunk + actor +
+   evaluation) and the 1-seed chunk time; tasks 1..5 run one chunk each (``train_policy_steps_per_s_by_task``).
+2. **Split of one iteration** (one PPO update), each piece a separately jitted program: the rollout (the
+   trainer's ``num_envs x rollout_steps`` scan with ``auto_reset_step``, the agent's actor and critic held
+   fixed; this is also ``env_policy_steps_per_s``), the update (GAE, advantage normalization and
+   ``epochs x minibatches`` agent updates on one batch), and the evaluation of phase 1 amortized over
+   ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5 (after the starts of tasks
+   0..5, so the regularizer has five earlier tasks) in alternation: ``update_cost_task5_over_task0`` (null
+   for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
+3. **Seeds**: run_cl's chunk program (seeds vmapped inside) on ``--seeds`` stacked seeds against the 1-seed
+   chunk of phase 1 (``wall_3_seeds_over_1``).
+4. **Peer** (skipped with ``--no-brax``): brax's ``brax.training.agents.ppo.train`` on
+   ``door_mjx.brax_env.BraxDoorEnv(task=0)`` and our plain PPO (``--method ppo`` with the same overrides),
+   both for the same ``--brax-steps`` (rounded up to whole chunks, at least four) on the same physics backend,
+   with the same batch: brax's ``num_envs`` = ours, ``unroll_length`` = ``rollout_steps`` (or the largest
+   divisor of it that keeps our minibatch size), ``batch_size x num_minibatches`` trajectories per update,
+   ``num_minibatches`` = ours, ``num_updates_per_batch`` = ``epochs``, so each of brax's training steps is one
+   of our updates (``num_envs x rollout_steps`` env steps) and each of its epochs (``num_evals``) one of our
+   chunks; gamma, GAE lambda, clipping, value and entropy coefficients, gradient clipping and the 64-64 tanh
+   networks as ours; ``--brax-lr``. Throughput is training only on both sides (brax with
+   ``run_evals=False``, ours without the periodic evaluation) over the epochs / chunks during which nothing
+   compiled (jax.monitoring's compile events; brax compiles in its first two epochs): brax's from the times
+   of its progress callbacks. Success: both final policies (ours: the Gaussian mean; brax:
+   ``deterministic=True``) on the ``eval_worlds`` held-out worlds of task 0 with one evaluator
+   (hnppo_jax.evaluate's loop with a policy function). If brax's train fails on the chosen backend, the peer
+   (ours too) falls back to mjx and the JSON says so (``brax_backend``, ``brax_error``). What still
+   differs: brax's policy is a tanh-squashed Gaussian with a state-dependent std, its rewards are not
+   normalized, its time-limit ends are masked rather than bootstrapped, and its auto-reset returns an env to
+   the episode's first state (same world) where ours draws a new world.
+
+Every figure is a median of ``--repeats`` timed calls after compile (the peer: all its compile-free chunks /
+epochs together). The last line is a JSON object. Cost with the defaults (cpu preset, hnppo, 3 repeats, the
+peer) on the 2-core CPU: about 25 minutes, most of it HN-PPO chunks (about a minute each: 8 in phase 1, 3 of
+3 seeds in phase 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import statistics
+import sys
+import time
+
+from experiments import run_cl
+from experiments.presets import PRESETS
+
+NUM_TASKS = 6
+MIN_PEER_CHUNKS = 4  # brax compiles in its first two epochs; at least two clean ones remain
+DEFAULT_BRAX_STEPS = 1_179_648  # 72 updates of the cpu preset's 16,384-step batch (our PPO: 0.99 on task 0)
+SEEDS_1 = (1,)
+SEEDS_N = (1, 27182, 31415, 2, 3, 4, 5, 6)
+TARGETS = {  # issue 6
+    "train_over_env": (">=", 0.8),
+    "train_policy_steps_per_s": (">=", 4000.0),
+    "compiles_for_six_tasks": ("<=", 1),
+    "compile_s": ("<=", 60.0),
+    "update_cost_task5_over_task0": ("<=", 1.3),
+    "wall_3_seeds_over_1": ("<=", 3.0),
+}
+PEER_KEYS = ("brax_backend", "brax_error", "peer_env_steps", "brax_unroll_length", "brax_batch_size",
+             "brax_num_minibatches", "brax_policy_steps_per_s", "brax_reported_sps", "brax_clean_epochs",
+             "brax_compiles", "brax_compile_s", "brax_success", "ours_ppo_policy_steps_per_s", "ours_ppo_success",
+             "ours_over_brax")
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+BACKEND_COMPILE = COMPILE_EVENTS[2]
+
+
+# --------------------------------------------------------------------------------------------- parsing
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="cpu", help=f"one of {', '.join(PRESETS)} (default cpu)")
+    p.add_argument("--method", default="hnppo", help=f"one of {', '.join(run_cl.METHOD_CHOICES)} (default hnppo)")
+    for flag in ("--num-envs", "--rollout-steps", "--epochs", "--minibatches", "--eval-every", "--eval-worlds"):
+        p.add_argument(flag, type=int, default=None, help="default: the preset's")
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats per figure (medians)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds of the vmapped run compared with 1 seed (default 3)")
+    p.add_argument("--brax-steps", type=int, default=DEFAULT_BRAX_STEPS,
+                   help="env steps of the peer comparison, for brax's PPO and ours (rounded up to whole chunks)")
+    p.add_argument("--brax-lr", type=float, default=3e-4, help="brax PPO's learning rate")
+    p.add_argument("--no-brax", action="store_true", help="skip the brax peer (its keys are then null)")
+    p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
+                   help="physics: auto = MuJoCo C on CPU (via the callback), MJX elsewhere")
+    p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: all cores)")
+    return p
+
+
+def _run_cl_config(args, parser, method):
+    """The TrainConfig run_cl builds for these flags (run_cl's parser and build_config; errors via ``parser``).
+
+    The budget is one chunk per task (``--updates-per-task eval_every``): the benchmark sets its own budgets,
+    and the chunk program does not depend on them (TrainConfig.program_key drops them)."""
+    pre = PRESETS[args.preset]
+    eval_every = pre.eval_every if args.eval_every is None else args.eval_every
+    argv = ["--method", method, "--out", "bench-train-unused", "--preset", args.preset, "--backend", args.backend,
+            "--threads", str(args.threads), "--updates-per-task", str(eval_every)]
+    for name in ("num_envs", "rollout_steps", "epochs", "minibatches", "eval_every", "eval_worlds"):
+        v = getattr(args, name)
+        if v is not None:
+            argv += ["--" + name.replace("_", "-"), str(v)]
+    return run_cl.build_config(run_cl.build_parser().parse_args(argv), parser)
+
+
+def brax_batch_shape(num_envs: int, rollout_steps: int, minibatches: int) -> dict:
+    """brax PPO's (unroll_length, batch_size, num_minibatches) with our update's env steps and minibatches.
+
+    brax collects ``batch_size * num_minibatches`` trajectories of ``unroll_length`` steps per training step,
+    ``num_envs`` at a time. Ours: ``num_envs * rollout_steps`` steps in ``minibatches`` minibatches. The
+    largest ``unroll_length`` dividing ``rollout_steps`` whose trajectory count splits into ``minibatches``
+    (``unroll_length = rollout_steps`` whenever ``minibatches`` divides ``num_envs``).
+    """
+    for unroll in sorted((u for u in range(1, rollout_steps + 1) if rollout_steps % u == 0), reverse=True):
+        trajectories = num_envs * (rollout_steps // unroll)
+        if trajectories % minibatches == 0:
+            return {"unroll_length": unroll, "batch_size": trajectories // minibatches, "num_minibatches": minibatches}
+    raise ValueError("unreachable: unroll_length 1 always fits")  # TrainConfig: minibatches divides the batch
+
+
+def parse(argv=None):
+    """Arguments and both configs (the benchmarked method's and the PPO peer's); every problem is a
+    parser.error, before anything is compiled."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.preset not in PRESETS:
+        parser.error(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
+    if args.method not in run_cl.METHOD_CHOICES:
+        parser.error(f"unknown method {args.method!r}; choose one of {', '.join(run_cl.METHOD_CHOICES)}")
+    for name in ("num_envs", "rollout_steps", "epochs", "minibatches", "eval_every", "eval_worlds", "repeats",
+                 "seeds", "brax_steps"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            parser.error(f"--{name.replace('_', '-')} must be positive, got {v}")
+    if args.seeds < 2:
+        parser.error(f"--seeds must be >= 2 (it is compared with 1 seed), got {args.seeds}")
+    if args.seeds > len(SEEDS_N):
+        parser.error(f"--seeds must be <= {len(SEEDS_N)}, got {args.seeds}")
+    if not args.brax_lr > 0:
+        parser.error(f"--brax-lr must be > 0, got {args.brax_lr}")
+    if args.threads < 0:
+        parser.error(f"--threads must be >= 0, got {args.threads}")
+    config = _run_cl_config(args, parser, args.method)
+    peer_config = _run_cl_config(args, parser, "ppo")
+    return args, config, peer_config
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+class _CompileLog:
+    """jax.monitoring listener (registered once per process): compile events while ``on``."""
+
+    def __init__(self):
+        self.on = False
+        self.events: list[tuple[str, float, str]] = []
+
+    def __call__(self, name, duration, **kw):
+        if self.on and name in COMPILE_EVENTS:
+            self.events.append((name, float(duration), str(kw.get("fun_name", ""))))
+
+    def start(self):
+        self.events = []
+        self.on = True
+
+    def stop(self):
+        self.on = False
+        return list(self.events)
+
+
+@functools.lru_cache(maxsize=None)
+def _compile_log() -> _CompileLog:
+    import jax
+
+    log = _CompileLog()
+    jax.monitoring.register_event_duration_secs_listener(log)
+    return log
+
+
+def _block(tree):
+    import jax
+
+    return jax.block_until_ready(tree)
+
+
+def _timed(fn, *a):
+    t0 = time.perf_counter()
+    out = _block(fn(*a))
+    return out, time.perf_counter() - t0
+
+
+def _median(xs):
+    return statistics.median(xs)
+
+
+def _r(x, nd=4):
+    return None if x is None else round(float(x), nd)
+
+
+def _make_rollout(config, env):
+    """The trainer's rollout (hnppo_jax.train.make_train_chunk's, step for step) with the agent's actor and
+    critic held fixed: ``rollout(carry, slot, task_id) -> (carry, traj, next_values)``."""
+    import jax
+
+    from hnppo_jax import train
+    from hnppo_jax.networks import actor_apply, critic_apply, gaussian_log_prob, gaussian_sample
+    from hnppo_jax.ppo import reward_normalizer_update
+
+    agent = train.make_agent(config)
+
+    def rollout(carry, slot, task_id):
+        actor, critic = agent.params(carry.agent, slot)
+
+        def step(c, _):
+            env_state, rn, key = c
+            key, k_act = jax.random.split(key)
+            obs = env_state.obs
+            mean, log_std = actor_apply(actor, obs)
+            action = gaussian_sample(k_act, mean, log_std)
+            log_prob = gaussian_log_prob(mean, log_std, action)
+            value = critic_apply(critic, obs)
+            env_state, final_obs = jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(env_state, action, task_id)
+            done = env_state.done
+            rn, reward = reward_normalizer_update(rn, env_state.reward, done > 0, config.gamma, config.reward_clip)
+            tr = train.Transition(obs=obs, action=action, log_prob=log_prob, value=value, reward=reward,
+                                  raw_reward=env_state.reward, done=done, final_obs=final_obs,
+                                  success=env_state.metrics["success"],
+                                  nonfinite_resets=env_state.metrics["nonfinite_resets"])
+            return (env_state, rn, key), tr
+
+        (env_state, rn, key), traj = jax.lax.scan(
+            step, (carry.env_state, carry.reward_norm, carry.key), None, length=config.rollout_steps)
+        next_values = critic_apply(critic, traj.final_obs)
+        return carry.replace(env_state=env_state, reward_norm=rn, key=key), traj, next_values
+
+    return rollout
+
+
+def _make_update(config):
+    """The trainer's update on one rollout (GAE, whole-rollout advantage normalization, ``epochs`` x
+    ``minibatches`` agent steps; make_train_chunk's ``one_update`` after its rollout):
+    ``update(agent_state, traj, next_values, key) -> (agent_state, mean loss)``."""
+    import jax
+    import jax.numpy as jnp
+
+    from hnppo_jax import train
+    from hnppo_jax.ppo import PPOBatch, compute_gae, normalize_advantages
+
+    agent = train.make_agent(config)
+    n_mb = config.minibatches
+    mb_size = config.batch_size // n_mb
+
+    def update(agent_state, traj, next_values, key):
+        ended = traj.done > 0
+        advantages, returns = compute_gae(traj.reward, traj.value, next_values, ended, ended, config.gamma,
+                                          config.gae_lambda)
+        advantages = normalize_advantages(advantages)
+        flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
+        batch = PPOBatch(obs=flat(traj.obs), actions=flat(traj.action), old_log_probs=flat(traj.log_prob),
+                         old_values=flat(traj.value), advantages=flat(advantages), returns=flat(returns))
+
+        def epoch(c, _):
+            agent_state, key = c
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, config.batch_size)
+            mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
+            agent_state, m = jax.lax.scan(agent.update, agent_state, mbs)
+            return (agent_state, key), m["loss"]
+
+        _, k_epochs = jax.random.split(key)
+        (agent_state, _), loss = jax.lax.scan(epoch, (agent_state, k_epochs), None, length=config.epochs)
+        return agent_state, jnp.mean(loss)
+
+    return update
+
+
+def make_policy_evaluate(env, n_worlds: int, eval_seed: int, act):
+    """hnppo_jax.evaluate.make_evaluate's loop (same held-out worlds, reset keys and success) acting with
+    ``act(params, obs[n, 15]) -> action[n, 6]``: ``evaluate(params, task_id) -> success rate``."""
+    import jax
+    import jax.numpy as jnp
+
+    from door_mjx.worlds import eval_world_index
+
+    length = env.config.episode_length
+
+    def evaluate(params, task_id):
+        idx = jnp.arange(n_worlds)
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(eval_seed), i))(idx)
+        state = jax.vmap(env.reset, in_axes=(0, None, 0))(keys, task_id, eval_world_index(idx))
+
+        def step(s, _):
+            return jax.vmap(env.step)(s, act(params, s.obs)), None
+
+        state, _ = jax.lax.scan(step, state, None, length=length)
+        return jnp.mean(state.success)
+
+    return evaluate
+
+
+class _Study:
+    """run_cl's programs for one config (fresh instances, nothing shared with run_cl's caches but the env)
+    and its per-task start, as run_cl.run does it."""
+
+    def __init__(self, config):
+        self.config = config
+        self.progs = run_cl._agent_programs.__wrapped__(config)
+        self.chunk = run_cl._chunk_program.__wrapped__(config.program_key())
+        self.reset_envs = run_cl._reset_program.__wrapped__(config.env, config.num_envs)
+        self.evaluate = run_cl._eval_program.__wrapped__(config.env, config.eval_worlds, config.eval_seed)
+
+    def init(self, seeds):
+        import jax.numpy as jnp
+
+        seeds_arr = jnp.asarray(seeds, jnp.uint32)
+        return seeds_arr, self.progs["init"](seeds_arr)
+
+    def begin(self, seeds_arr, agents, pos, task):
+        import jax
+
+        from hnppo_jax import train
+
+        slot = train.agent_slot(self.config, pos)
+        k_agent, k_env, k_carry = self.progs["keys"](seeds_arr, task)
+        carry = train.TaskCarry(
+            agent=self.progs["begin"](agents, slot, k_agent), env_state=self.reset_envs(k_env, task),
+            reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(self.config.num_envs))(seeds_arr), key=k_carry)
+        return _block(carry), slot
+
+    def iteration(self, carry, slot, task):
+        """One run_cl chunk: ``(carry, chunk_s, eval_s)`` (eval_s: per-slot actor + held-out evaluation)."""
+        import jax
+
+        t0 = time.perf_counter()
+        carry, m = self.chunk(carry, slot, task)
+        _block((carry, m))
+        t1 = time.perf_counter()
+        actor = self.progs["actor"](carry.agent, slot)
+        jax.device_get(self.evaluate(actor, task))
+        jax.device_get(m)
+        return carry, t1 - t0, time.perf_counter() - t1
+
+
+def _compile_counts(events, names):
+    """Backend compilations per program name (events' fun_name is 'jit(<python name>)')."""
+    out = {}
+    for key, fun in names.items():
+        out[key] = sum(1 for e, _, f in events if e == BACKEND_COMPILE and f == f"jit({fun})")
+    return out
+
+
+# --------------------------------------------------------------------------------------------- phases
+
+
+def phase_study(config, repeats, log):
+    """Six tasks at positions 0..5 through run_cl's programs; counts and times every compilation."""
+    import jax
+
+    study = _Study(config)
+    clog = _compile_log()
+    steps_chunk = config.eval_every * config.batch_size
+    clog.start()
+    t_start = time.perf_counter()
+    seeds_arr, agents = study.init(SEEDS_1)
+    by_task, chunk_t0, eval_t0, states = {}, [], [], {}
+    for pos, task in enumerate(range(NUM_TASKS)):
+        carry, slot = study.begin(seeds_arr, agents, pos, task)
+        if pos == 0:  # ahead of time (the jitted programs' calls reuse these executables): no timed compile
+            study.chunk.lower(carry, slot, task).compile()
+            study.progs["actor"].lower(carry.agent, slot).compile()
+            actor_shape = jax.eval_shape(study.progs["actor"], carry.agent, slot)
+            study.evaluate.lower(actor_shape, task).compile()
+        n = repeats if pos == 0 else 1
+        times = []
+        for _ in range(n):
+            carry, c_s, e_s = study.iteration(carry, slot, task)
+            times.append(c_s + e_s)
+            if pos == 0:
+                chunk_t0.append(c_s)
+                eval_t0.append(e_s)
+        by_task[task] = steps_chunk / _median(times)
+        log(f"  task {task} (slot {slot}): {by_task[task]:9.0f} policy steps/s incl. updates and evaluation "
+            f"({_median(times):.2f} s per chunk of {config.eval_every} updates)")
+        if pos == 0:
+            states["carry_task0"] = carry
+        agents = carry.agent
+    wall = time.perf_counter() - t_start
+    events = clog.stop()
+    states["agents_task5"] = agents
+    chunk_fun = "train_chunk"
+    names = {"chunk": chunk_fun, "begin": "begin", "reset": "reset_envs", "evaluate": "evaluate"}
+    counts = _compile_counts(events, names)
+    cache = {"chunk": study.chunk._cache_size(), "begin": study.progs["begin"]._cache_size(),
+             "reset": study.reset_envs._cache_size(), "actor": study.progs["actor"]._cache_size(),
+             "evaluate": study.evaluate._cache_size(), "keys": study.progs["keys"]._cache_size(),
+             "init": study.progs["init"]._cache_size()}
+    compile_s = sum(d for _, d, _ in events)
+    chunk_compile_s = sum(d for _, d, f in events if f in (chunk_fun, f"jit({chunk_fun})"))
+    res = {
+        "study": study, "states": states,
+        "train_policy_steps_per_s": by_task[0],  # median over task 0's chunk + actor + evaluation times
+        "train_policy_steps_per_s_by_task": {str(k): _r(v, 1) for k, v in by_task.items()},
+        "chunk_s": _median(chunk_t0), "eval_s": _median(eval_t0),
+        "compiles_for_six_tasks": counts["chunk"],
+        "compiles_by_program": counts,
+        "jit_cache_sizes": cache,
+        "backend_compiles_six_tasks": sum(1 for e, _, _ in events if e == BACKEND_COMPILE),
+        "compile_s": compile_s, "compile_chunk_s": chunk_compile_s, "six_task_wall_s": wall,
+    }
+    log(f"  compiles: {counts} (jit caches {cache}); compile time {compile_s:.1f} s "
+        f"(chunk {chunk_compile_s:.1f} s); six-task phase {wall:.1f} s")
+    return res
+
+
+def phase_split(config, study_res, repeats, log):
+    """Rollout alone, update alone (task 0 and, for HN-PPO, task 5), evaluation from the study."""
+    import jax
+
+    study = study_res["study"]
+    env = run_cl._env(config.env)
+    rollout = jax.jit(jax.vmap(_make_rollout(config, env), in_axes=(0, None, None)))
+    update = jax.jit(jax.vmap(_make_update(config)))
+    carry = study_res["states"]["carry_task0"]
+    slot0 = 0
+    carry, traj, next_values = _block(rollout(carry, slot0, 0))  # compile + warm-up
+    agent0 = carry.agent
+    hn_regularized = config.is_hn and config.method != "hnppo-fresh"
+    agent5 = study_res["states"]["agents_task5"] if hn_regularized else None
+    if agent5 is not None:
+        assert int(agent5.task_id[0]) == NUM_TASKS - 1 and int(agent5.target_mask[0].sum()) == NUM_TASKS - 1
+    _block(update(agent0, traj, next_values, carry.key))  # compile + warm-up
+    if agent5 is not None:
+        _block(update(agent5, traj, next_values, carry.key))
+    roll_t, up0_t, up5_t = [], [], []
+    for r in range(repeats):
+        (carry, traj, next_values), dt = _timed(rollout, carry, slot0, 0)
+        roll_t.append(dt)
+        # Task 0 and task 5 alternate which goes first (the same program; only the agent state differs).
+        order = ((agent0, up0_t), (agent5, up5_t)) if r % 2 == 0 else ((agent5, up5_t), (agent0, up0_t))
+        for agent_state, times in order:
+            if agent_state is not None:
+                times.append(_timed(update, agent_state, traj, next_values, carry.key)[1])
+    rollout_s, update_s = _median(roll_t), _median(up0_t)
+    eval_s_per_update = study_res["eval_s"] / config.eval_every
+    total = rollout_s + update_s + eval_s_per_update
+    res = {
+        "env_policy_steps_per_s": config.batch_size / rollout_s,
+        "rollout_s": rollout_s, "update_s": update_s, "eval_s_per_update": eval_s_per_update,
+        "iteration_s": total,
+        "rollout_frac": rollout_s / total, "update_frac": update_s / total, "eval_frac": eval_s_per_update / total,
+        "chunk_s_per_update": study_res["chunk_s"] / config.eval_every,
+        "update_s_task0": update_s,
+        "update_s_task5": _median(up5_t) if up5_t else None,
+        "update_cost_task5_over_task0": (_median(up5_t) / update_s) if up5_t else None,
+    }
+    res["overhead_s_per_update"] = res["chunk_s_per_update"] - rollout_s - update_s
+    log(f"  per update: rollout {rollout_s:.3f} s ({res['rollout_frac']:.0%}), update {update_s:.3f} s "
+        f"({res['update_frac']:.0%}), evaluation {eval_s_per_update:.3f} s ({res['eval_frac']:.0%}); the chunk "
+        f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s)")
+    if up5_t:
+        log(f"  update at task 5 {res['update_s_task5']:.3f} s vs task 0 {update_s:.3f} s: "
+            f"{res['update_cost_task5_over_task0']:.2f}x")
+    return res
+
+
+def phase_seeds(config, study_res, n_seeds, repeats, log):
+    """run_cl's chunk on ``n_seeds`` seeds (one more compile: a new batch shape) vs 1 seed. The seeds'
+    task-0 carries come from the 1-seed programs and are stacked (what run_cl's seed-vmapped start gives)."""
+    import jax
+    import jax.numpy as jnp
+
+    study = study_res["study"]
+    clog = _compile_log()
+    carries = []
+    for seed in SEEDS_N[:n_seeds]:
+        seeds_arr, agents = study.init((seed,))
+        carry, slot = study.begin(seeds_arr, agents, 0, 0)
+        carries.append(carry)
+    carry = _block(jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *carries))
+    clog.start()
+    study.chunk.lower(carry, slot, 0).compile()
+    compile_s = sum(d for _, d, _ in clog.events)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        carry, m = study.chunk(carry, slot, 0)
+        _block((carry, m))
+        times.append(time.perf_counter() - t0)
+    events = clog.stop()
+    chunk_n = _median(times)
+    ratio = chunk_n / study_res["chunk_s"]
+    log(f"  chunk: {n_seeds} seeds {chunk_n:.2f} s vs 1 seed {study_res['chunk_s']:.2f} s: {ratio:.2f}x "
+        f"(compile for {n_seeds} seeds {compile_s:.1f} s)")
+    return {"seeds_vmapped": n_seeds, "chunk_s_1_seed": study_res["chunk_s"], "chunk_s_n_seeds": chunk_n,
+            "wall_n_seeds_over_1": ratio, "wall_3_seeds_over_1": ratio if n_seeds == 3 else None,
+            "compile_n_seeds_s": compile_s,
+            "compiles_n_seeds": sum(1 for e, _, f in events if e == BACKEND_COMPILE and f == "jit(train_chunk)")}
+
+
+def _success(env_config, n_worlds, eval_seed, act, params):
+    import jax
+
+    env = run_cl._env(env_config)
+    ev = jax.jit(make_policy_evaluate(env, n_worlds, eval_seed, act))
+    return float(jax.device_get(ev(params, 0)))
+
+
+def _ours_ppo(peer_config, n_chunks, log):
+    """Our plain PPO on task 0 for ``n_chunks`` chunks (no periodic evaluation): env steps/s over the chunks
+    during which nothing compiled, and the final actor's success."""
+    import jax
+
+    from hnppo_jax.networks import actor_apply
+
+    study = _Study(peer_config)
+    seeds_arr, agents = study.init(SEEDS_1)
+    carry, slot = study.begin(seeds_arr, agents, 0, 0)
+    study.chunk.lower(carry, slot, 0).compile()
+    clog = _compile_log()
+    times = []
+    for _ in range(n_chunks):
+        clog.start()
+        t0 = time.perf_counter()
+        carry, m = study.chunk(carry, slot, 0)
+        _block((carry, m))
+        if not clog.stop():  # the same rule as brax's side: chunks during which nothing compiled
+            times.append(time.perf_counter() - t0)
+    steps_chunk = peer_config.eval_every * peer_config.batch_size
+    rate = steps_chunk * len(times) / sum(times) if times else None
+    actor = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], study.progs["actor"](carry.agent, slot)))
+    success = _success(peer_config.env, peer_config.eval_worlds, peer_config.eval_seed,
+                       lambda p, obs: actor_apply(p, obs)[0], actor)
+    log(f"  ours (PPO): {rate or float('nan'):9.0f} env steps/s over {len(times)} chunks without compilation; "
+        f"success {success:.2f} after {steps_chunk * n_chunks} env steps")
+    return rate, success
+
+
+def _brax_ppo(peer_config, shape, n_chunks, lr, log):
+    """brax's PPO on task 0; env steps/s from the progress callbacks after the first (which follows the
+    compile of brax's training epoch), and the final deterministic policy's success."""
+    import jax
+    import jax.numpy as jnp
+    from brax.training.agents.ppo import networks as brax_networks
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from door_mjx.brax_compat import ensure_brax_compat
+    from door_mjx.brax_env import BraxDoorEnv
+
+    ensure_brax_compat()
+    c = peer_config
+    env_config, backend = c.env, c.env.backend
+    env = BraxDoorEnv(task=0, config=env_config)
+    steps = n_chunks * c.eval_every * c.batch_size
+    hidden = c.ppo.network.hidden
+    factory = functools.partial(brax_networks.make_ppo_networks, policy_hidden_layer_sizes=hidden,
+                                value_hidden_layer_sizes=hidden, activation=jnp.tanh)
+    clog = _compile_log()
+    marks = []  # (time, env steps, brax's own training/sps of the epoch, compile events so far)
+
+    def progress(num_steps, metrics):
+        sps = metrics.get("training/sps")
+        marks.append((time.perf_counter(), int(num_steps), None if sps is None else float(sps), len(clog.events)))
+
+    # run_evals=False: brax's own evaluator (training worlds) is not run, so both sides time training only.
+    # (With the mujoco backend that evaluator also fails under door_mjx.brax_compat's shim: "mesh should be
+    # the same across the entire program", the shim's pmap axis name against brax's 'i'.)
+    # bootstrap_on_timeout stays off: it needs info["time_out"], which brax's EpisodeWrapper does not set.
+    clog.start()
+    try:
+        make_policy, params, _ = brax_ppo.train(
+            environment=env, num_timesteps=steps, episode_length=env_config.episode_length, num_envs=c.num_envs,
+            unroll_length=shape["unroll_length"], batch_size=shape["batch_size"],
+            num_minibatches=shape["num_minibatches"], num_updates_per_batch=c.epochs, learning_rate=lr,
+            entropy_cost=c.ppo.loss.ent_coef, discounting=c.gamma, gae_lambda=c.gae_lambda,
+            clipping_epsilon=c.ppo.loss.clip_eps, vf_loss_coefficient=c.ppo.loss.vf_coef,
+            max_grad_norm=c.ppo.max_grad_norm, normalize_observations=False,
+            network_factory=factory, num_evals=n_chunks + 1, run_evals=False, seed=0, progress_fn=progress)
+    finally:
+        events = clog.stop()
+    if len(marks) != n_chunks or marks[-1][1] != steps:
+        raise RuntimeError(f"brax PPO reported {[m[1] for m in marks]} env steps, expected {n_chunks} epochs "
+                           f"ending at {steps}")
+    # After compile: the intervals between consecutive progress callbacks (one training epoch = one of our
+    # chunks each) during which nothing compiled. brax compiles its training epoch at the first call and
+    # again at the second (the first call's inputs come from the replicating shim, later ones from the
+    # pmap's own outputs), so the first two epochs drop out.
+    clean = [(b[0] - a[0], b[1] - a[1], b[2]) for a, b in zip(marks, marks[1:]) if b[3] == a[3]]
+    rate = sum(n for _, n, _ in clean) / sum(t for t, _, _ in clean) if clean else None
+    sps = [x for _, _, x in clean if x is not None]
+    info = {"brax_clean_epochs": len(clean),
+            "brax_compiles": sum(1 for e, _, _ in events if e == BACKEND_COMPILE),
+            "brax_compile_s": sum(d for _, d, _ in events),
+            "brax_reported_sps": _median(sps) if sps else None}
+    params = jax.device_get(params)  # plain host arrays: no pmap shardings into our evaluator's program
+    key = jax.random.PRNGKey(0)
+    success = _success(c.env, c.eval_worlds, c.eval_seed,
+                       lambda p, obs: make_policy(p, deterministic=True)(obs, key)[0], params)
+    log(f"  brax PPO ({backend}): {rate or float('nan'):9.0f} env steps/s over {len(clean)} epochs without "
+        f"compilation (its own training/sps median {info['brax_reported_sps'] or float('nan'):.0f}; "
+        f"{info['brax_compiles']} compilations, {info['brax_compile_s']:.1f} s); success {success:.2f} after "
+        f"{steps} env steps")
+    return rate, success, info
+
+
+def phase_peer(args, peer_config, log):
+    shape = brax_batch_shape(peer_config.num_envs, peer_config.rollout_steps, peer_config.minibatches)
+    steps_chunk = peer_config.eval_every * peer_config.batch_size
+    n_chunks = max(MIN_PEER_CHUNKS, math.ceil(args.brax_steps / steps_chunk))
+    backend = peer_config.env.backend
+    res = {"brax_backend": backend, "brax_error": None, "peer_env_steps": n_chunks * steps_chunk, **{
+        f"brax_{k}": v for k, v in shape.items()}}
+    log(f"  {n_chunks} chunks of {steps_chunk} env steps each side; brax: num_envs {peer_config.num_envs}, "
+        f"unroll_length {shape['unroll_length']}, batch_size {shape['batch_size']}, num_minibatches "
+        f"{shape['num_minibatches']}, num_updates_per_batch {peer_config.epochs}")
+    try:
+        b_rate, b_success, b_info = _brax_ppo(peer_config, shape, n_chunks, args.brax_lr, log)
+    except Exception as exc:  # noqa: BLE001  (any failure of brax on this backend: fall back to mjx)
+        if backend == "mjx":
+            raise
+        res["brax_error"] = f"{type(exc).__name__}: {str(exc)[:300]}"
+        log(f"  brax PPO failed on {backend} ({res['brax_error']}); the peer falls back to mjx on both sides")
+        backend = "mjx"
+        res["brax_backend"] = backend
+        peer_config = dataclasses.replace(peer_config, env=dataclasses.replace(peer_config.env, backend=backend))
+        b_rate, b_success, b_info = _brax_ppo(peer_config, shape, n_chunks, args.brax_lr, log)
+    o_rate, o_success = _ours_ppo(peer_config, n_chunks, log)
+    res.update({"brax_policy_steps_per_s": b_rate, "brax_success": b_success, **b_info,
+                "ours_ppo_policy_steps_per_s": o_rate, "ours_ppo_success": o_success,
+                "ours_over_brax": o_rate / b_rate if o_rate and b_rate else None})
+    return res
+
+
+# --------------------------------------------------------------------------------------------- main
+
+
+def run(args, config, peer_config, log=print) -> dict:
+    import jax
+
+    dev = jax.devices()[0]
+    log(f"device: {dev.device_kind} ({dev.platform}); backend {config.env.backend}; method {config.method} "
+        f"({args.method}); preset {args.preset}: {config.num_envs} envs x {config.rollout_steps} steps = "
+        f"{config.batch_size} per update, {config.epochs} epochs x {config.minibatches} minibatches, "
+        f"evaluation of {config.eval_worlds} worlds every {config.eval_every} updates; {args.repeats} repeats")
+    t0 = time.perf_counter()
+    el = lambda: f"({time.perf_counter() - t0:.0f} s)"  # noqa: E731
+    log(f"[1/4] six-task study (run_cl's programs) {el()}")
+    study = phase_study(config, args.repeats, log)
+    log(f"[2/4] split of one iteration {el()}")
+    split = phase_split(config, study, args.repeats, log)
+    log(f"[3/4] {args.seeds} seeds vmapped vs 1 {el()}")
+    seeds = phase_seeds(config, study, args.seeds, args.repeats, log)
+    peer = {k: None for k in PEER_KEYS}
+    if args.no_brax:
+        log(f"[4/4] brax peer skipped (--no-brax) {el()}")
+    else:
+        log(f"[4/4] peer: brax's PPO against ours (plain PPO), same batch and budget {el()}")
+        peer.update(phase_peer(args, peer_config, log))
+    train_rate = study["train_policy_steps_per_s"]
+    out = {
+        "device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
+        "backend": config.env.backend, "preset": args.preset, "method": args.method,
+        "num_envs": config.num_envs, "rollout_steps": config.rollout_steps, "batch": config.batch_size,
+        "epochs": config.epochs, "minibatches": config.minibatches, "eval_every": config.eval_every,
+        "eval_worlds": config.eval_worlds, "episode_length": config.env.episode_length, "repeats": args.repeats,
+        "env_policy_steps_per_s": _r(split["env_policy_steps_per_s"], 1),
+        "train_policy_steps_per_s": _r(train_rate, 1),
+        "train_over_env": _r(train_rate / split["env_policy_steps_per_s"]),
+        "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
+        "rollout_s": _r(split["rollout_s"]), "update_s": _r(split["update_s"]),
+        "eval_s_per_update": _r(split["eval_s_per_update"]), "iteration_s": _r(split["iteration_s"]),
+        "rollout_frac": _r(split["rollout_frac"]), "update_frac": _r(split["update_frac"]),
+        "eval_frac": _r(split["eval_frac"]), "chunk_s_per_update": _r(split["chunk_s_per_update"]),
+        "overhead_s_per_update": _r(split["overhead_s_per_update"]),
+        "compiles_for_six_tasks": study["compiles_for_six_tasks"],
+        "compiles_by_program": study["compiles_by_program"], "jit_cache_sizes": study["jit_cache_sizes"],
+        "backend_compiles_six_tasks": study["backend_compiles_six_tasks"],
+        "compile_s": _r(study["compile_s"], 2), "compile_chunk_s": _r(study["compile_chunk_s"], 2),
+        "six_task_wall_s": _r(study["six_task_wall_s"], 2),
+        "update_s_task0": _r(split["update_s_task0"]), "update_s_task5": _r(split["update_s_task5"]),
+        "update_cost_task5_over_task0": _r(split["update_cost_task5_over_task0"]),
+        "seeds_vmapped": seeds["seeds_vmapped"], "chunk_s_1_seed": _r(seeds["chunk_s_1_seed"]),
+        "chunk_s_n_seeds": _r(seeds["chunk_s_n_seeds"]), "wall_n_seeds_over_1": _r(seeds["wall_n_seeds_over_1"]),
+        "wall_3_seeds_over_1": _r(seeds["wall_3_seeds_over_1"]), "compile_n_seeds_s": _r(seeds["compile_n_seeds_s"], 2),
+        "compiles_n_seeds": seeds["compiles_n_seeds"],
+        **{k: (_r(v, 4) if isinstance(v, float) else v) for k, v in peer.items()},
+    }
+    out["targets"] = {k: {"target": f"{op} {v}", "met": None if out[k] is None else
+                          bool(out[k] >= v if op == ">=" else out[k] <= v)} for k, (op, v) in TARGETS.items()}
+    out["bench_wall_s"] = _r(time.perf_counter() - t0, 1)
+    log(f"train {out['train_policy_steps_per_s']} vs env {out['env_policy_steps_per_s']} policy steps/s "
+        f"(ratio {out['train_over_env']}); compiles for six tasks {out['compiles_for_six_tasks']} "
+        f"({out['compile_s']} s); task 5 / task 0 update {out['update_cost_task5_over_task0']}; "
+        f"{args.seeds} seeds / 1 {out['wall_n_seeds_over_1']}; ours / brax {out['ours_over_brax']}")
+    print(json.dumps(out), flush=True)
+    return out
+
+
+def main(argv=None) -> dict:
+    args, config, peer_config = parse(argv)
+    import jax
+
+    # As run_cl: synchronous CPU dispatch (the host waits for every program anyway).
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    return run(args, config, peer_config, functools.partial(print, flush=True))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

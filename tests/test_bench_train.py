@@ -1,0 +1,113 @@
+"""experiments.bench_train: bad input fails before anything is compiled; one tiny end-to-end run.
+
+The run is the smoke preset with plain PPO and no brax peer (brax's compile alone would double this
+file's time); it compiles run_cl's programs once for the six tasks, the split's rollout and update, and
+the chunk for three seeds.
+"""
+
+import dataclasses
+import json
+import math
+
+import pytest
+
+from experiments import bench_train, run_cl
+
+TINY = ["--preset", "smoke", "--method", "ppo", "--repeats", "1", "--no-brax"]
+
+BAD = [
+    (["--method", "sac"], "unknown method"),
+    (["--preset", "huge"], "unknown preset"),
+    (["--repeats", "0"], "--repeats must be positive"),
+    (["--num-envs", "0"], "--num-envs must be positive"),
+    (["--rollout-steps", "-4"], "--rollout-steps must be positive"),
+    (["--eval-every", "0"], "--eval-every must be positive"),
+    (["--eval-worlds", "0"], "--eval-worlds must be positive"),
+    (["--seeds", "1"], "--seeds must be >= 2"),
+    (["--brax-steps", "0"], "--brax-steps must be positive"),
+    (["--brax-lr", "0"], "--brax-lr must be > 0"),
+    (["--threads", "-1"], "--threads must be >= 0"),
+    (["--backend", "tpu"], "invalid choice"),
+    (["--num-envs", "x"], "invalid int value"),
+    (["--minibatches", "3"], "does not divide into 3 minibatches"),  # TrainConfig's check, via build_config
+]
+
+
+@pytest.mark.parametrize("extra,message", BAD)
+def test_bad_input_errors_before_compiling(monkeypatch, capsys, extra, message):
+    monkeypatch.setattr(bench_train, "run", lambda *a, **k: pytest.fail("bad input reached the benchmark"))
+    log = bench_train._compile_log()
+    log.start()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            bench_train.main(TINY + extra)  # argparse: the last flag wins
+    finally:
+        events = log.stop()
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not [e for e in events if e[0] == bench_train.BACKEND_COMPILE]
+
+
+def test_config_is_run_cls():
+    """The benchmarked config is run_cl's for the same preset, method and overrides (budget aside)."""
+    for method, extra in (("hnppo", []), ("ppo", ["--epochs", "2", "--eval-worlds", "7"])):
+        _, config, peer = bench_train.parse(["--method", method, *extra])
+        ref = run_cl.build_config(run_cl.build_parser().parse_args(
+            ["--method", method, "--out", "x", "--preset", "cpu", *extra]), None)
+        assert config.program_key() == ref.program_key()
+        assert dataclasses.replace(config, updates_per_task=ref.updates_per_task) == ref
+        assert peer.method == "ppo" and peer.batch_size == ref.batch_size and peer.epochs == ref.epochs
+
+
+@pytest.mark.parametrize("num_envs,rollout,minibatches", [(128, 128, 16), (4, 16, 2), (3, 8, 4), (8, 4096, 256),
+                                                          (5, 7, 35)])
+def test_brax_batch_shape_matches_ours(num_envs, rollout, minibatches):
+    s = bench_train.brax_batch_shape(num_envs, rollout, minibatches)
+    trajectories = s["batch_size"] * s["num_minibatches"]
+    assert s["num_minibatches"] == minibatches
+    assert trajectories * s["unroll_length"] == num_envs * rollout  # env steps per update
+    assert trajectories % num_envs == 0 and rollout % s["unroll_length"] == 0  # brax's requirement
+    assert s["batch_size"] * s["unroll_length"] == num_envs * rollout // minibatches  # minibatch size
+    if num_envs % minibatches == 0:
+        assert s["unroll_length"] == rollout
+
+
+POSITIVE = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_env", "compile_s",
+            "compile_chunk_s", "rollout_s", "update_s", "eval_s_per_update", "iteration_s", "rollout_frac",
+            "update_frac", "eval_frac", "chunk_s_per_update", "update_s_task0", "chunk_s_1_seed",
+            "chunk_s_n_seeds", "wall_3_seeds_over_1", "wall_n_seeds_over_1", "compile_n_seeds_s",
+            "six_task_wall_s")
+REQUIRED = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_env", "compiles_for_six_tasks",
+            "compile_s", "update_cost_task5_over_task0", "wall_3_seeds_over_1", "brax_policy_steps_per_s",
+            "ours_over_brax", "rollout_s", "update_s", "eval_s_per_update", "rollout_frac", "update_frac",
+            "eval_frac", "device", "platform", "num_envs", "rollout_steps", "epochs", "minibatches", "eval_every",
+            "eval_worlds", "backend")
+
+
+def test_tiny_end_to_end(capsys):
+    result = bench_train.main(TINY)
+    lines = capsys.readouterr().out.strip().splitlines()
+    out = json.loads(lines[-1])  # the last line is the JSON object
+    assert out == json.loads(json.dumps(result))
+    assert len(lines) > 5  # human-readable lines before it
+    for k in REQUIRED + POSITIVE + bench_train.PEER_KEYS:
+        assert k in out, k
+    for k in POSITIVE:
+        assert isinstance(out[k], (int, float)) and math.isfinite(out[k]) and out[k] > 0, (k, out[k])
+    assert (out["num_envs"], out["rollout_steps"], out["batch"], out["epochs"], out["minibatches"],
+            out["eval_every"], out["eval_worlds"], out["method"]) == (4, 16, 64, 1, 2, 1, 2, "ppo")
+    assert out["backend"] == "mujoco" and out["platform"] == "cpu"
+    assert out["train_over_env"] == pytest.approx(out["train_policy_steps_per_s"] / out["env_policy_steps_per_s"],
+                                                  rel=1e-2)
+    assert out["rollout_frac"] + out["update_frac"] + out["eval_frac"] == pytest.approx(1.0, abs=1e-3)
+    # One compiled program serves the six tasks (and every per-task piece compiles once).
+    assert out["compiles_for_six_tasks"] == 1
+    assert set(out["compiles_by_program"].values()) == {1}
+    assert set(out["jit_cache_sizes"].values()) == {1}
+    assert sorted(out["train_policy_steps_per_s_by_task"]) == [str(t) for t in range(6)]
+    assert all(v > 0 for v in out["train_policy_steps_per_s_by_task"].values())
+    assert out["seeds_vmapped"] == 3 and out["compiles_n_seeds"] == 1  # one more program, for the new shape
+    assert out["update_cost_task5_over_task0"] is None  # plain PPO: no regularizer
+    assert all(out[k] is None for k in bench_train.PEER_KEYS)  # --no-brax
+    assert set(out["targets"]) == set(bench_train.TARGETS)
+    assert out["targets"]["compiles_for_six_tasks"]["met"] is True
