@@ -12,7 +12,9 @@ import jax
 
 def _device_put_replicated(x, devices):
     n = len(devices)
-    return jax.pmap(lambda _: x, devices=devices)(jax.numpy.arange(n))
+    # axis_name="i": brax's PPO pmaps over axis 'i' (its _PMAP_AXIS_NAME); without it, brax's evaluator fails
+    # under the mujoco backend with "mesh should be the same across the entire program".
+    return jax.pmap(lambda _: x, axis_name="i", devices=devices)(jax.numpy.arange(n))
 
 
 def ensure_brax_compat() -> bool:

@@ -14,13 +14,14 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    ``compile_s`` the whole study's compile time. Task 0 runs ``--repeats`` chunks: their medians give
    ``train_policy_steps_per_s`` (``eval_every * num_envs * rollout_steps`` policy steps per chunk + actor +
    evaluation) and the 1-seed chunk time; tasks 1..5 run one chunk each (``train_policy_steps_per_s_by_task``).
-2. **Split of one iteration** (one PPO update), each piece a separately jitted program: the rollout (the
-   trainer's ``num_envs x rollout_steps`` scan with ``auto_reset_step``, the agent's actor and critic held
-   fixed; this is also ``env_policy_steps_per_s``), the update (GAE, advantage normalization and
-   ``epochs x minibatches`` agent updates on one batch), and the evaluation of phase 1 amortized over
-   ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5 (after the starts of tasks
-   0..5, so the regularizer has five earlier tasks) in alternation: ``update_cost_task5_over_task0`` (null
-   for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
+2. **Split of one iteration** (one PPO update, ``hnppo_jax.train.make_update``), each piece a separately
+   jitted program built from the trainer's own builders: the rollout (``train.make_rollout``: the
+   ``num_envs x rollout_steps`` scan with ``auto_reset_step``, the agent's actor and critic held fixed; this
+   is also ``env_policy_steps_per_s``), the update (``train.make_learn``: the bootstrap values, GAE,
+   advantage normalization and ``epochs x minibatches`` agent updates on one batch), and the evaluation of
+   phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
+   (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
+   ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
 3. **Seeds**: run_cl's chunk program (seeds vmapped inside) on ``--seeds`` stacked seeds against the 1-seed
    chunk of phase 1 (``wall_3_seeds_over_1``).
 4. **Peer** (skipped with ``--no-brax``): brax's ``brax.training.agents.ppo.train`` on
@@ -215,81 +216,24 @@ def _r(x, nd=4):
     return None if x is None else round(float(x), nd)
 
 
-def _make_rollout(config, env):
-    """The trainer's rollout (hnppo_jax.train.make_train_chunk's, step for step) with the agent's actor and
-    critic held fixed: ``rollout(carry, slot, task_id) -> (carry, traj, next_values)``."""
+def _split_programs(config, env):
+    """The trainer's update in its two pieces (hnppo_jax.train.make_update's), each jitted and vmapped over
+    seeds: ``rollout(carry, slot, task_id) -> (carry, traj, critic)`` (make_rollout with the slot's actor and
+    critic, held fixed) and ``learn(agent_state, traj, critic, key) -> (agent_state, metrics)`` (make_learn:
+    the bootstrap values, GAE, advantage normalization and the agent's minibatch steps)."""
     import jax
 
     from hnppo_jax import train
-    from hnppo_jax.networks import actor_apply, critic_apply, gaussian_log_prob, gaussian_sample
-    from hnppo_jax.ppo import reward_normalizer_update
 
     agent = train.make_agent(config)
+    trainer_rollout = train.make_rollout(config, env)
 
     def rollout(carry, slot, task_id):
         actor, critic = agent.params(carry.agent, slot)
+        carry, traj = trainer_rollout(carry, actor, critic, task_id)
+        return carry, traj, critic
 
-        def step(c, _):
-            env_state, rn, key = c
-            key, k_act = jax.random.split(key)
-            obs = env_state.obs
-            mean, log_std = actor_apply(actor, obs)
-            action = gaussian_sample(k_act, mean, log_std)
-            log_prob = gaussian_log_prob(mean, log_std, action)
-            value = critic_apply(critic, obs)
-            env_state, final_obs = jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(env_state, action, task_id)
-            done = env_state.done
-            rn, reward = reward_normalizer_update(rn, env_state.reward, done > 0, config.gamma, config.reward_clip)
-            tr = train.Transition(obs=obs, action=action, log_prob=log_prob, value=value, reward=reward,
-                                  raw_reward=env_state.reward, done=done, final_obs=final_obs,
-                                  success=env_state.metrics["success"],
-                                  nonfinite_resets=env_state.metrics["nonfinite_resets"])
-            return (env_state, rn, key), tr
-
-        (env_state, rn, key), traj = jax.lax.scan(
-            step, (carry.env_state, carry.reward_norm, carry.key), None, length=config.rollout_steps)
-        next_values = critic_apply(critic, traj.final_obs)
-        return carry.replace(env_state=env_state, reward_norm=rn, key=key), traj, next_values
-
-    return rollout
-
-
-def _make_update(config):
-    """The trainer's update on one rollout (GAE, whole-rollout advantage normalization, ``epochs`` x
-    ``minibatches`` agent steps; make_train_chunk's ``one_update`` after its rollout):
-    ``update(agent_state, traj, next_values, key) -> (agent_state, mean loss)``."""
-    import jax
-    import jax.numpy as jnp
-
-    from hnppo_jax import train
-    from hnppo_jax.ppo import PPOBatch, compute_gae, normalize_advantages
-
-    agent = train.make_agent(config)
-    n_mb = config.minibatches
-    mb_size = config.batch_size // n_mb
-
-    def update(agent_state, traj, next_values, key):
-        ended = traj.done > 0
-        advantages, returns = compute_gae(traj.reward, traj.value, next_values, ended, ended, config.gamma,
-                                          config.gae_lambda)
-        advantages = normalize_advantages(advantages)
-        flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
-        batch = PPOBatch(obs=flat(traj.obs), actions=flat(traj.action), old_log_probs=flat(traj.log_prob),
-                         old_values=flat(traj.value), advantages=flat(advantages), returns=flat(returns))
-
-        def epoch(c, _):
-            agent_state, key = c
-            key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, config.batch_size)
-            mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
-            agent_state, m = jax.lax.scan(agent.update, agent_state, mbs)
-            return (agent_state, key), m["loss"]
-
-        _, k_epochs = jax.random.split(key)
-        (agent_state, _), loss = jax.lax.scan(epoch, (agent_state, k_epochs), None, length=config.epochs)
-        return agent_state, jnp.mean(loss)
-
-    return update
+    return jax.jit(jax.vmap(rollout, in_axes=(0, None, None))), jax.jit(jax.vmap(train.make_learn(config)))
 
 
 def make_policy_evaluate(env, n_worlds: int, eval_seed: int, act):
@@ -322,10 +266,10 @@ class _Study:
 
     def __init__(self, config):
         self.config = config
-        self.progs = run_cl._agent_programs.__wrapped__(config)
-        self.chunk = run_cl._chunk_program.__wrapped__(config.program_key())
-        self.reset_envs = run_cl._reset_program.__wrapped__(config.env, config.num_envs)
-        self.evaluate = run_cl._eval_program.__wrapped__(config.env, config.eval_worlds, config.eval_seed)
+        self.progs = run_cl.agent_programs.__wrapped__(config)
+        self.chunk = run_cl.chunk_program.__wrapped__(config.program_key())
+        self.reset_envs = run_cl.reset_program.__wrapped__(config.env, config.num_envs)
+        self.evaluate = run_cl.eval_program.__wrapped__(config.env, config.eval_worlds, config.eval_seed)
 
     def init(self, seeds):
         import jax.numpy as jnp
@@ -432,32 +376,29 @@ def phase_study(config, repeats, log):
 
 def phase_split(config, study_res, repeats, log):
     """Rollout alone, update alone (task 0 and, for HN-PPO, task 5), evaluation from the study."""
-    import jax
-
     study = study_res["study"]
-    env = run_cl._env(config.env)
-    rollout = jax.jit(jax.vmap(_make_rollout(config, env), in_axes=(0, None, None)))
-    update = jax.jit(jax.vmap(_make_update(config)))
+    rollout, update = _split_programs(config, run_cl.get_env(config.env))
     carry = study_res["states"]["carry_task0"]
     slot0 = 0
-    carry, traj, next_values = _block(rollout(carry, slot0, 0))  # compile + warm-up
+    carry, traj, critic = _block(rollout(carry, slot0, 0))  # compile + warm-up
     agent0 = carry.agent
     hn_regularized = config.is_hn and config.method != "hnppo-fresh"
     agent5 = study_res["states"]["agents_task5"] if hn_regularized else None
     if agent5 is not None:
         assert int(agent5.task_id[0]) == NUM_TASKS - 1 and int(agent5.target_mask[0].sum()) == NUM_TASKS - 1
-    _block(update(agent0, traj, next_values, carry.key))  # compile + warm-up
+    # The learn key: the trainer's is split from carry.key; any key costs the same.
+    _block(update(agent0, traj, critic, carry.key))  # compile + warm-up
     if agent5 is not None:
-        _block(update(agent5, traj, next_values, carry.key))
+        _block(update(agent5, traj, critic, carry.key))
     roll_t, up0_t, up5_t = [], [], []
     for r in range(repeats):
-        (carry, traj, next_values), dt = _timed(rollout, carry, slot0, 0)
+        (carry, traj, critic), dt = _timed(rollout, carry, slot0, 0)
         roll_t.append(dt)
         # Task 0 and task 5 alternate which goes first (the same program; only the agent state differs).
         order = ((agent0, up0_t), (agent5, up5_t)) if r % 2 == 0 else ((agent5, up5_t), (agent0, up0_t))
         for agent_state, times in order:
             if agent_state is not None:
-                times.append(_timed(update, agent_state, traj, next_values, carry.key)[1])
+                times.append(_timed(update, agent_state, traj, critic, carry.key)[1])
     rollout_s, update_s = _median(roll_t), _median(up0_t)
     eval_s_per_update = study_res["eval_s"] / config.eval_every
     total = rollout_s + update_s + eval_s_per_update
@@ -518,7 +459,7 @@ def phase_seeds(config, study_res, n_seeds, repeats, log):
 def _success(env_config, n_worlds, eval_seed, act, params):
     import jax
 
-    env = run_cl._env(env_config)
+    env = run_cl.get_env(env_config)
     ev = jax.jit(make_policy_evaluate(env, n_worlds, eval_seed, act))
     return float(jax.device_get(ev(params, 0)))
 
@@ -580,8 +521,8 @@ def _brax_ppo(peer_config, shape, n_chunks, lr, log):
         marks.append((time.perf_counter(), int(num_steps), None if sps is None else float(sps), len(clog.events)))
 
     # run_evals=False: brax's own evaluator (training worlds) is not run, so both sides time training only.
-    # (With the mujoco backend that evaluator also fails under door_mjx.brax_compat's shim: "mesh should be
-    # the same across the entire program", the shim's pmap axis name against brax's 'i'.)
+    # (It used to fail with the mujoco backend, "mesh should be the same across the entire program", until
+    # door_mjx.brax_compat's replicating pmap took brax's axis name 'i'; that is not why it is off.)
     # bootstrap_on_timeout stays off: it needs info["time_out"], which brax's EpisodeWrapper does not set.
     clog.start()
     try:

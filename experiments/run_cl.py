@@ -100,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
+    g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
+                   help="HN-PPO's Adam: torch (the reference, eps before bias correction) or optax")
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
                    help="physics: MJX-JAX, or MuJoCo C inside the compiled program; auto = mujoco on CPU, mjx on GPU")
     p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: all cores)")
@@ -170,6 +172,7 @@ def build_config(args, parser):
             hn_default, lr=pick(args.lr, hn_default.lr), beta=pick(beta, hn_default.beta),
             max_grad_norm=pick(args.max_grad_norm, hn_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, hn_default.adam_eps),
+            adam_flavor=pick(args.adam_flavor, hn_default.adam_flavor),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
@@ -179,8 +182,9 @@ def build_config(args, parser):
             ppo_default, lr=pick(args.lr, ppo_default.lr),
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
-        if method not in ("hnppo", "hnppo-fc", "hnppo-fresh") and (beta is not None or args.embedding_dim):
-            parser.error(f"--beta/--embedding-dim apply to the hnppo methods, not {method}")
+        if method not in ("hnppo", "hnppo-fc", "hnppo-fresh") and (beta is not None or args.embedding_dim
+                                                                    or args.adam_flavor):
+            parser.error(f"--beta/--embedding-dim/--adam-flavor apply to the hnppo methods, not {method}")
         config = TrainConfig(
             method=method, env=env, hnppo=hn, ppo=ppo, num_envs=num_envs, rollout_steps=rollout,
             updates_per_task=ups, epochs=pick(args.epochs, pre.epochs),
@@ -204,43 +208,43 @@ def config_record(config, args) -> dict:
 
 
 @functools.lru_cache(maxsize=None)
-def _env(env_config):
+def get_env(env_config):
     from door_mjx.env import DoorEnv
 
     return DoorEnv(env_config)
 
 
 @functools.lru_cache(maxsize=None)
-def _chunk_program(program_key):
+def chunk_program(program_key):
     import jax
 
     from hnppo_jax.train import make_train_chunk
 
-    return jax.jit(jax.vmap(make_train_chunk(program_key, _env(program_key.env)), in_axes=(0, None, None)))
+    return jax.jit(jax.vmap(make_train_chunk(program_key, get_env(program_key.env)), in_axes=(0, None, None)))
 
 
 @functools.lru_cache(maxsize=None)
-def _reset_program(env_config, num_envs):
+def reset_program(env_config, num_envs):
     import jax
 
     from hnppo_jax.train import TrainConfig, make_reset_envs
 
     cfg = TrainConfig(method="ppo", env=env_config, num_envs=num_envs, rollout_steps=1, minibatches=1,
                       updates_per_task=1, eval_every=1)
-    return jax.jit(jax.vmap(make_reset_envs(cfg, _env(env_config)), in_axes=(0, None)))
+    return jax.jit(jax.vmap(make_reset_envs(cfg, get_env(env_config)), in_axes=(0, None)))
 
 
 @functools.lru_cache(maxsize=None)
-def _eval_program(env_config, n_worlds, eval_seed):
+def eval_program(env_config, n_worlds, eval_seed):
     import jax
 
     from hnppo_jax.evaluate import make_evaluate
 
-    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, _env(env_config)), in_axes=(0, None)))
+    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config)), in_axes=(0, None)))
 
 
 @functools.lru_cache(maxsize=None)
-def _agent_programs(config):
+def agent_programs(config):
     """Small agent-only programs (no env): init, task start, per-slot actor."""
     import jax
 
@@ -415,10 +419,10 @@ def run(config, args, log=print) -> dict:
     tasks, seeds = tuple(args.tasks), tuple(args.seeds)
     n_seeds = len(seeds)
     seeds_arr = jnp.asarray(seeds, jnp.uint32)
-    progs = _agent_programs(config)
-    chunk = _chunk_program(config.program_key())
-    reset_envs = _reset_program(config.env, config.num_envs)
-    evaluate = _eval_program(config.env, config.eval_worlds, config.eval_seed)
+    progs = agent_programs(config)
+    chunk = chunk_program(config.program_key())
+    reset_envs = reset_program(config.env, config.num_envs)
+    evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed)
 
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}

@@ -8,6 +8,9 @@ PureJaxRL style: ``make_*`` builders return pure functions; jit / vmap (over see
 - The CLI runs the same pieces split at the evaluation points so it can print progress from the host:
   :func:`make_begin_task` (agent task start + env reset), :func:`make_train_chunk` (``eval_every`` updates,
   one compiled program reused for every chunk of every task) and :func:`evaluate.make_evaluate`.
+- One update (:func:`make_update`) is :func:`make_rollout` (collect a batch with fixed actor and critic)
+  followed by :func:`make_learn` (GAE and the agent's minibatch steps on that batch); both are public so
+  that they can also be run (and timed) alone.
 
 One PPO update: a rollout ``lax.scan`` of ``rollout_steps`` over ``num_envs`` envs with
 ``env.auto_reset_step``; running reward normalization (divide by the running std of the discounted return,
@@ -257,13 +260,12 @@ def make_begin_task(config: TrainConfig, env: DoorEnv | None = None) -> Callable
     return begin_task
 
 
-def make_train_chunk(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
-    """``train_chunk(carry, slot, task_id) -> (carry, metrics)``: ``eval_every`` PPO updates as one
-    ``lax.scan``; metrics are arrays with a leading ``[eval_every]`` axis."""
+def make_rollout(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
+    """``rollout(carry, actor, critic, task_id) -> (carry, traj)``: ``rollout_steps`` steps of the
+    ``num_envs`` envs (``env.auto_reset_step``) with the given actor and critic, as one ``lax.scan``; the
+    running reward normalizer and the key advance in ``carry`` (its agent is untouched). ``traj`` is a
+    :class:`Transition` with leading ``[rollout_steps, num_envs]`` axes."""
     env = DoorEnv(config.env) if env is None else env
-    agent = make_agent(config)
-    n_mb = config.minibatches
-    mb_size = config.batch_size // n_mb
 
     def rollout(carry: TaskCarry, actor, critic, task_id):
         def step(c, _):
@@ -287,15 +289,29 @@ def make_train_chunk(config: TrainConfig, env: DoorEnv | None = None) -> Callabl
             step, (carry.env_state, carry.reward_norm, carry.key), None, length=config.rollout_steps)
         return carry.replace(env_state=env_state, reward_norm=rn, key=key), traj
 
-    def one_update(carry: TaskCarry, slot, task_id):
-        actor, critic = agent.params(carry.agent, slot)
-        carry, traj = rollout(carry, actor, critic, task_id)
+    return rollout
+
+
+def make_learn(config: TrainConfig) -> Callable:
+    """``learn(agent_state, traj, critic, key) -> (agent_state, metrics)``: the update on one rollout.
+
+    GAE (every episode end a time-limit truncation, bootstrapped with ``critic``'s value of the episode's
+    final observation; ``critic`` is the one the rollout used), advantages normalized over the whole rollout,
+    then ``epochs`` x ``minibatches`` steps of the agent's update, each epoch on a fresh permutation drawn
+    from ``key``. Metrics: the minibatch steps' means (``loss``, ``policy_loss``, ``value_loss``,
+    ``entropy``, ``approx_kl``, ``grad_norm``) and ``nonfinite_updates`` (skipped steps).
+    """
+    agent = make_agent(config)
+    n_mb = config.minibatches
+    mb_size = config.batch_size // n_mb
+
+    def learn(agent_state, traj: Transition, critic, key):
         next_values = critic_apply(critic, traj.final_obs)
         ended = traj.done > 0
         advantages, returns = compute_gae(traj.reward, traj.value, next_values, ended, ended,
                                           config.gamma, config.gae_lambda)
         advantages = normalize_advantages(advantages)
-        flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])
+        flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
         batch = PPOBatch(obs=flat(traj.obs), actions=flat(traj.action), old_log_probs=flat(traj.log_prob),
                          old_values=flat(traj.value), advantages=flat(advantages), returns=flat(returns))
 
@@ -307,23 +323,52 @@ def make_train_chunk(config: TrainConfig, env: DoorEnv | None = None) -> Callabl
             agent_state, m = jax.lax.scan(agent.update, agent_state, mbs)
             return (agent_state, key), m
 
-        key, k_epochs = jax.random.split(carry.key)
-        (agent_state, _), m = jax.lax.scan(epoch, (carry.agent, k_epochs), None, length=config.epochs)
-        episodes = jnp.sum(traj.done)
-        metrics = {
-            "loss": jnp.mean(m["loss"]), "policy_loss": jnp.mean(m["policy_loss"]),
-            "value_loss": jnp.mean(m["value_loss"]), "entropy": jnp.mean(m["entropy"]),
-            "approx_kl": jnp.mean(m["approx_kl"]), "grad_norm": jnp.mean(m["grad_norm"]),
-            "nonfinite_updates": jnp.sum(m["nonfinite"]),
-            "nonfinite_resets": jnp.sum(traj.nonfinite_resets),
-            "reward": jnp.mean(traj.raw_reward),
-            "episodes": episodes,
-            "train_success": jnp.sum(traj.success * traj.done) / jnp.maximum(episodes, 1.0),
-        }
-        return carry.replace(agent=agent_state, key=key), metrics
+        (agent_state, _), m = jax.lax.scan(epoch, (agent_state, key), None, length=config.epochs)
+        metrics = {k: jnp.mean(m[k]) for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl",
+                                               "grad_norm")}
+        metrics["nonfinite_updates"] = jnp.sum(m["nonfinite"])
+        return agent_state, metrics
+
+    return learn
+
+
+def rollout_metrics(traj: Transition) -> dict:
+    """A rollout's figures: diverged-physics resets, mean raw reward, finished episodes and their success
+    rate."""
+    episodes = jnp.sum(traj.done)
+    return {
+        "nonfinite_resets": jnp.sum(traj.nonfinite_resets),
+        "reward": jnp.mean(traj.raw_reward),
+        "episodes": episodes,
+        "train_success": jnp.sum(traj.success * traj.done) / jnp.maximum(episodes, 1.0),
+    }
+
+
+def make_update(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
+    """``update(carry, slot, task_id) -> (carry, metrics)``: one PPO update, the slot's actor and critic
+    (:func:`make_agent`'s ``params``) through :func:`make_rollout`, then :func:`make_learn` with a key split
+    from the carry's; metrics: ``learn``'s and :func:`rollout_metrics`."""
+    agent = make_agent(config)
+    rollout = make_rollout(config, env)
+    learn = make_learn(config)
+
+    def update(carry: TaskCarry, slot, task_id):
+        actor, critic = agent.params(carry.agent, slot)
+        carry, traj = rollout(carry, actor, critic, task_id)
+        key, k_learn = jax.random.split(carry.key)
+        agent_state, metrics = learn(carry.agent, traj, critic, k_learn)
+        return carry.replace(agent=agent_state, key=key), {**metrics, **rollout_metrics(traj)}
+
+    return update
+
+
+def make_train_chunk(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
+    """``train_chunk(carry, slot, task_id) -> (carry, metrics)``: ``eval_every`` PPO updates
+    (:func:`make_update`) as one ``lax.scan``; metrics are arrays with a leading ``[eval_every]`` axis."""
+    update = make_update(config, env)
 
     def train_chunk(carry: TaskCarry, slot, task_id):
-        return jax.lax.scan(lambda c, _: one_update(c, slot, task_id), carry, None, length=config.eval_every)
+        return jax.lax.scan(lambda c, _: update(c, slot, task_id), carry, None, length=config.eval_every)
 
     return train_chunk
 

@@ -82,12 +82,12 @@ def test_seeds_differ_from_one_compile(runs):
     for m in METHODS:
         cfg = run_cl.build_config(run_cl.build_parser().parse_args(
             ["--method", m, "--out", "x", *SMOKE]), None)
-        kinds[cfg.program_key()] = run_cl._chunk_program(cfg.program_key())
+        kinds[cfg.program_key()] = run_cl.chunk_program(cfg.program_key())
     assert len(kinds) == 3  # ppo (ppo, ppo-finetune), hnppo (hnppo, hnppo-fresh), hnppo-fc
     for prog in kinds.values():
         assert prog._cache_size() == 1
     cfg = run_cl.build_config(run_cl.build_parser().parse_args(["--method", "ppo", "--out", "x", *SMOKE]), None)
-    assert run_cl._eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
+    assert run_cl.eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
 
 
 def test_same_seed_twice_identical(runs):
@@ -192,3 +192,41 @@ def test_make_train_task_one_program_for_every_task():
     np.testing.assert_array_equal(emb1[:, 0], emb0[:, 0])  # task 1 never moves task 0's embedding
     assert not np.allclose(emb1[:, 1], emb0[:, 1])  # ... and trains its own
     assert not np.allclose(np.asarray(m1["train"]["loss"])[0], np.asarray(m1["train"]["loss"])[1])  # seeds differ
+
+
+def test_rollout_and_learn_compose_to_the_chunk():
+    """make_rollout + make_learn (+ rollout_metrics), composed by hand, give make_train_chunk's numbers."""
+    import jax
+
+    from door_mjx.env import DoorEnv, EnvConfig
+    from hnppo_jax import train
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    cfg = train.TrainConfig(method="hnppo", env=EnvConfig(episode_length=8, backend="mujoco"),
+                            hnppo=HNPPOConfig(hypernet_hidden=(16, 16)), num_envs=4, rollout_steps=8,
+                            updates_per_task=2, epochs=2, minibatches=2, eval_every=2, eval_worlds=2)
+    env = DoorEnv(cfg.env)
+    agent = train.make_agent(cfg)
+    key = jax.random.PRNGKey(3)
+    carry0 = train.make_begin_task(cfg, env)(agent.init(key), 1, 1, key)
+    rollout, learn = train.make_rollout(cfg, env), train.make_learn(cfg)
+
+    @jax.jit
+    def by_hand(carry, slot, task_id):
+        actor, critic = agent.params(carry.agent, slot)
+        carry, traj = rollout(carry, actor, critic, task_id)
+        key, k_learn = jax.random.split(carry.key)
+        agent_state, m = learn(carry.agent, traj, critic, k_learn)
+        return carry.replace(agent=agent_state, key=key), {**m, **train.rollout_metrics(traj)}
+
+    carry, ms = carry0, []
+    for _ in range(cfg.eval_every):
+        carry, m = by_hand(carry, 1, 1)
+        ms.append(m)
+    ref_carry, ref_m = jax.jit(train.make_train_chunk(cfg, env))(carry0, 1, 1)
+    assert set(ref_m) == set(ms[0])
+    for k in ref_m:
+        np.testing.assert_allclose(np.asarray(ref_m[k]), np.stack([np.asarray(m[k]) for m in ms]), rtol=1e-6,
+                                   atol=1e-7, err_msg=k)
+    for a, b in zip(jax.tree_util.tree_leaves(ref_carry), jax.tree_util.tree_leaves(carry)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
