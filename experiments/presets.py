@@ -19,6 +19,12 @@ class Preset:
     eval_every: int
     eval_worlds: int
     episode_length: int = 128
+    # HN-PPO optimizer for this budget (None: HNPPOConfig's defaults, the paper's). See CPU below for why
+    # the cpu preset departs from the paper's torch-Adam-on-1e-4-clipped-gradients.
+    hnppo_adam_flavor: str | None = None
+    hnppo_lr: float | None = None
+    hnppo_max_grad_norm: float | None = None
+    hnppo_beta: float | None = None
     doc: str = ""
 
 
@@ -30,15 +36,22 @@ PAPER = Preset(
     epochs=10, minibatches=256, eval_every=6, eval_worlds=100)
 
 # cpu: the default, sized for this 2-core machine. 128 envs x 128 steps = 16,384 policy steps per update,
-# 4 epochs x 16 minibatches of 1,024; 24 updates = 393,216 policy steps per task (tasks 4-5: 48 updates,
-# 786,432), a 100-world evaluation every 6 updates. Cost estimate, see CPU_COST below.
-CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(24, 24, 24, 24, 48, 48),
-             epochs=4, minibatches=16, eval_every=6, eval_worlds=100,
-             doc="Measured on 2 cores with the MuJoCo C backend (the CPU default), 1 seed, after compile: HN-PPO "
-                 "1,607 and PPO 15,199 policy steps/s including updates and evaluation (progress lines of "
-                 "`run_cl --method hnppo|ppo --tasks 0 --seeds 1 --preset cpu --updates-per-task 12 --eval-every 6`). "
-                 "HN-PPO is bound by its 7.4M-parameter update; tasks 0-5 = 216 updates x 16,384 = 3.5M policy "
-                 "steps, about 37 min plus compile.")
+# 4 epochs x 4 minibatches of 4,096; 96 updates = 1.57M policy steps per task (tasks 4-5: 144 updates,
+# 2.36M), a 100-world evaluation every 12 updates; 11.0M policy steps for tasks 0-5.
+#
+# HN-PPO's optimizer differs from the paper's here, on purpose. The paper clips the joint gradient to 1e-4
+# over 7.4M weights and steps PyTorch's Adam (eps 1e-5): per-weight gradients (~4e-8) sit far below eps, so
+# it is normalized gradient descent with a fixed step, which needed ~940k minibatch steps per task; this
+# budget has 1,536. Plain Adam (optax) with PPO's usual 0.5 clip instead moves every generated weight by
+# about lr * ||h||_1 through the head plus ~lr * 2,800 through the 640x640 layer (Adam normalizes the
+# rank-one outer-product gradients per entry), so lr 5e-7 moves the generated policy about as fast as
+# PPO's lr 1e-3 moves its own weights (1e-5 and 5e-5 made training worse; docs/RESULTS.md lists the
+# tries). beta keeps the paper's balance of regularizer to clipped PPO gradient: 0.001 * 0.5 / 1e-4 = 5.
+CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(96, 96, 96, 96, 144, 144),
+             epochs=4, minibatches=4, eval_every=12, eval_worlds=100,
+             hnppo_adam_flavor="optax", hnppo_lr=5e-7, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
+             doc="HN-PPO with the cpu preset's optimizer (optax Adam, lr 5e-7, clip 0.5, beta 5); "
+                 "throughput: python -m experiments.bench_train (docs/BENCHMARKS.md).")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,

@@ -119,6 +119,15 @@ def _positive(parser, name, value):
         parser.error(f"--{name} must be positive, got {value}")
 
 
+def preset_hnppo_config(preset) -> "HNPPOConfig":
+    """HNPPOConfig's defaults (the paper's) with the preset's HN-PPO optimizer values put in."""
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    values = {"adam_flavor": preset.hnppo_adam_flavor, "lr": preset.hnppo_lr,
+              "max_grad_norm": preset.hnppo_max_grad_norm, "beta": preset.hnppo_beta}
+    return HNPPOConfig(**{k: v for k, v in values.items() if v is not None})
+
+
 def build_config(args, parser):
     """TrainConfig from preset + flags; every problem is a parser.error (nothing compiled or written)."""
     from door_mjx.env import EnvConfig
@@ -164,7 +173,7 @@ def build_config(args, parser):
         env_kw["backend"] = EnvConfig(backend=args.backend).resolved_backend()
         env_kw["threads"] = args.threads
         env = EnvConfig(episode_length=pick(args.episode_length, pre.episode_length), **env_kw)
-        hn_default, ppo_default = HNPPOConfig(), PPOAgentConfig()
+        hn_default, ppo_default = preset_hnppo_config(pre), PPOAgentConfig()
         hn_loss = dataclasses.replace(
             hn_default.loss, clip_eps=pick(args.clip, hn_default.loss.clip_eps),
             ent_coef=pick(args.ent_coef, hn_default.loss.ent_coef), vf_coef=pick(args.vf_coef, hn_default.loss.vf_coef))

@@ -164,7 +164,10 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     r = _load(outs["hnppo"])
     acc = np.mean([cl_metrics(m)["accuracy"] for m in r["accuracy_matrix"]])
     assert f"{acc:.3f} +- " in text and "(0.81)" in text  # ours next to the paper's A for HN-PPO
-    assert text.count("| hnppo `") == 2 and text.count("| ppo `") == 2
+    assert text.count("| hnppo `") == 4 and text.count("| ppo `") == 4  # success, metrics, 2 curve rows
+    assert "steps to 0.9" in text and f"R matrix of hnppo `{outs['hnppo']}`" in text
+    h = r["config"]["hnppo"]
+    assert f"{h['adam_flavor']} Adam lr {h['lr']}, clip {h['max_grad_norm']}, beta {h['beta']}" in text
     with pytest.raises(SystemExit, match="results.json not found"):
         report.main([str(tmp_path / "nothing")])
 
@@ -230,3 +233,34 @@ def test_rollout_and_learn_compose_to_the_chunk():
                                    atol=1e-7, err_msg=k)
     for a, b in zip(jax.tree_util.tree_leaves(ref_carry), jax.tree_util.tree_leaves(carry)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def _config(*argv):
+    parser = run_cl.build_parser()
+    return run_cl.build_config(parser.parse_args(["--out", "x", *argv]), parser)
+
+
+def test_presets_carry_their_hnppo_optimizer():
+    """cpu: optax Adam at the preset's lr/clip/beta; paper: the reference values; flags win over both."""
+    from experiments.presets import CPU
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    cpu = _config("--method", "hnppo").hnppo
+    assert (cpu.adam_flavor, cpu.lr, cpu.max_grad_norm, cpu.beta) == (
+        CPU.hnppo_adam_flavor, CPU.hnppo_lr, CPU.hnppo_max_grad_norm, CPU.hnppo_beta)
+    paper, ref = _config("--method", "hnppo", "--preset", "paper").hnppo, HNPPOConfig()
+    assert (paper.adam_flavor, paper.lr, paper.max_grad_norm, paper.beta) == (
+        ref.adam_flavor, ref.lr, ref.max_grad_norm, ref.beta)
+    flags = _config("--method", "hnppo-fc", "--adam-flavor", "torch", "--lr", "0.005", "--beta", "0.001").hnppo
+    assert (flags.adam_flavor, flags.lr, flags.beta, flags.max_grad_norm) == ("torch", 0.005, 0.001, 0.5)
+    assert _config("--method", "hnppo-fc-beta0").hnppo.beta == 0.0
+    assert _config("--method", "ppo").ppo.lr == 1e-3  # the presets' HN-PPO values never reach the PPO baselines
+
+
+def test_adam_flavor_only_for_hnppo_methods(capsys):
+    with pytest.raises(SystemExit):
+        _config("--method", "ppo", "--adam-flavor", "optax")
+    assert "--adam-flavor apply to the hnppo methods" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--adam-flavor", "sgd")
+    assert "invalid choice" in capsys.readouterr().err
