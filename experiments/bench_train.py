@@ -236,30 +236,6 @@ def _split_programs(config, env):
     return jax.jit(jax.vmap(rollout, in_axes=(0, None, None))), jax.jit(jax.vmap(train.make_learn(config)))
 
 
-def make_policy_evaluate(env, n_worlds: int, eval_seed: int, act):
-    """hnppo_jax.evaluate.make_evaluate's loop (same held-out worlds, reset keys and success) acting with
-    ``act(params, obs[n, 15]) -> action[n, 6]``: ``evaluate(params, task_id) -> success rate``."""
-    import jax
-    import jax.numpy as jnp
-
-    from door_mjx.worlds import eval_world_index
-
-    length = env.config.episode_length
-
-    def evaluate(params, task_id):
-        idx = jnp.arange(n_worlds)
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(eval_seed), i))(idx)
-        state = jax.vmap(env.reset, in_axes=(0, None, 0))(keys, task_id, eval_world_index(idx))
-
-        def step(s, _):
-            return jax.vmap(env.step)(s, act(params, s.obs)), None
-
-        state, _ = jax.lax.scan(step, state, None, length=length)
-        return jnp.mean(state.success)
-
-    return evaluate
-
-
 class _Study:
     """run_cl's programs for one config (fresh instances, nothing shared with run_cl's caches but the env)
     and its per-task start, as run_cl.run does it."""
@@ -278,15 +254,7 @@ class _Study:
         return seeds_arr, self.progs["init"](seeds_arr)
 
     def begin(self, seeds_arr, agents, pos, task):
-        import jax
-
-        from hnppo_jax import train
-
-        slot = train.agent_slot(self.config, pos)
-        k_agent, k_env, k_carry = self.progs["keys"](seeds_arr, task)
-        carry = train.TaskCarry(
-            agent=self.progs["begin"](agents, slot, k_agent), env_state=self.reset_envs(k_env, task),
-            reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(self.config.num_envs))(seeds_arr), key=k_carry)
+        carry, slot = run_cl.begin_task(self.config, self.progs, self.reset_envs, seeds_arr, agents, pos, task)
         return _block(carry), slot
 
     def iteration(self, carry, slot, task):
@@ -457,11 +425,13 @@ def phase_seeds(config, study_res, n_seeds, repeats, log):
 
 
 def _success(env_config, n_worlds, eval_seed, act, params):
+    """Task-0 success of ``act(params, obs)`` on the held-out worlds (hnppo_jax.evaluate's loop)."""
     import jax
 
-    env = run_cl.get_env(env_config)
-    ev = jax.jit(make_policy_evaluate(env, n_worlds, eval_seed, act))
-    return float(jax.device_get(ev(params, 0)))
+    from hnppo_jax.evaluate import make_evaluate
+
+    evaluate = make_evaluate(env_config, n_worlds, eval_seed, run_cl.get_env(env_config), policy=act)
+    return float(jax.device_get(jax.jit(evaluate)(params, 0)["success"]))
 
 
 def _ours_ppo(peer_config, n_chunks, log):
@@ -469,7 +439,7 @@ def _ours_ppo(peer_config, n_chunks, log):
     during which nothing compiled, and the final actor's success."""
     import jax
 
-    from hnppo_jax.networks import actor_apply
+    from hnppo_jax.evaluate import gaussian_mean_policy
 
     study = _Study(peer_config)
     seeds_arr, agents = study.init(SEEDS_1)
@@ -488,7 +458,7 @@ def _ours_ppo(peer_config, n_chunks, log):
     rate = steps_chunk * len(times) / sum(times) if times else None
     actor = jax.device_get(jax.tree_util.tree_map(lambda x: x[0], study.progs["actor"](carry.agent, slot)))
     success = _success(peer_config.env, peer_config.eval_worlds, peer_config.eval_seed,
-                       lambda p, obs: actor_apply(p, obs)[0], actor)
+                       gaussian_mean_policy, actor)
     log(f"  ours (PPO): {rate or float('nan'):9.0f} env steps/s over {len(times)} chunks without compilation; "
         f"success {success:.2f} after {steps_chunk * n_chunks} env steps")
     return rate, success

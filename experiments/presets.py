@@ -25,6 +25,7 @@ class Preset:
     hnppo_lr: float | None = None
     hnppo_max_grad_norm: float | None = None
     hnppo_beta: float | None = None
+    hnppo_critic_lr: float | None = None  # hnppo-fc's fresh critic
     doc: str = ""
 
 
@@ -44,13 +45,15 @@ PAPER = Preset(
 # it is normalized gradient descent with a fixed step, which needed ~940k minibatch steps per task; this
 # budget has 1,536. Plain Adam (optax) with PPO's usual 0.5 clip instead moves every generated weight by
 # about lr * ||h||_1 through the head plus ~lr * 2,800 through the 640x640 layer (Adam normalizes the
-# rank-one outer-product gradients per entry), so lr 5e-7 moves the generated policy about as fast as
-# PPO's lr 1e-3 moves its own weights (1e-5 and 5e-5 made training worse; docs/RESULTS.md lists the
-# tries). beta keeps the paper's balance of regularizer to clipped PPO gradient: 0.001 * 0.5 / 1e-4 = 5.
+# rank-one outer-product gradients per entry), so lr 5e-7 to 2e-6 moves the generated policy about as fast
+# as PPO's lr 1e-3 moves its own weights; 1e-5 and 5e-5 made training worse (docs/runs/tune-task0, listed
+# in docs/RESULTS.md). hnppo-fc's fresh critic is a plain critic and gets PPO's lr 1e-3. beta keeps the
+# paper's balance of regularizer to clipped PPO gradient: 0.001 * 0.5 / 1e-4 = 5.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(96, 96, 96, 96, 144, 144),
              epochs=4, minibatches=4, eval_every=12, eval_worlds=100,
-             hnppo_adam_flavor="optax", hnppo_lr=5e-7, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
-             doc="HN-PPO with the cpu preset's optimizer (optax Adam, lr 5e-7, clip 0.5, beta 5); "
+             hnppo_adam_flavor="optax", hnppo_lr=2e-6, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
+             hnppo_critic_lr=1e-3,
+             doc="HN-PPO with the cpu preset's optimizer (optax Adam, lr 2e-6, clip 0.5, beta 5, fresh critic lr 1e-3); "
                  "throughput: python -m experiments.bench_train (docs/BENCHMARKS.md).")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).

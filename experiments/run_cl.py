@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--eval-every", int), ("--eval-worlds", int), ("--episode-length", int),
                       ("--beta", float), ("--lr", float), ("--max-grad-norm", float), ("--clip", float),
                       ("--ent-coef", float), ("--vf-coef", float), ("--adam-eps", float), ("--gamma", float),
-                      ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
+                      ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int), ("--critic-lr", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
@@ -124,7 +124,8 @@ def preset_hnppo_config(preset) -> "HNPPOConfig":
     from hnppo_jax.hnppo import HNPPOConfig
 
     values = {"adam_flavor": preset.hnppo_adam_flavor, "lr": preset.hnppo_lr,
-              "max_grad_norm": preset.hnppo_max_grad_norm, "beta": preset.hnppo_beta}
+              "max_grad_norm": preset.hnppo_max_grad_norm, "beta": preset.hnppo_beta,
+              "critic_lr": preset.hnppo_critic_lr}
     return HNPPOConfig(**{k: v for k, v in values.items() if v is not None})
 
 
@@ -182,6 +183,7 @@ def build_config(args, parser):
             max_grad_norm=pick(args.max_grad_norm, hn_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, hn_default.adam_eps),
             adam_flavor=pick(args.adam_flavor, hn_default.adam_flavor),
+            critic_lr=pick(args.critic_lr, hn_default.critic_lr),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
@@ -192,8 +194,8 @@ def build_config(args, parser):
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
         if method not in ("hnppo", "hnppo-fc", "hnppo-fresh") and (beta is not None or args.embedding_dim
-                                                                    or args.adam_flavor):
-            parser.error(f"--beta/--embedding-dim/--adam-flavor apply to the hnppo methods, not {method}")
+                                                                    or args.adam_flavor or args.critic_lr):
+            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr apply to the hnppo methods, not {method}")
         config = TrainConfig(
             method=method, env=env, hnppo=hn, ppo=ppo, num_envs=num_envs, rollout_steps=rollout,
             updates_per_task=ups, epochs=pick(args.epochs, pre.epochs),
@@ -416,6 +418,22 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
         parser.error(f"--out {out} is not empty and holds no study; choose another --out")
 
 
+def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task):
+    """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
+    fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
+    :func:`reset_program`)."""
+    import jax
+
+    from hnppo_jax import train
+
+    slot = train.agent_slot(config, pos)
+    k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
+    carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent), env_state=reset_envs(k_env, task),
+                            reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
+                            key=k_carry)
+    return carry, slot
+
+
 def run(config, args, log=print) -> dict:
     import jax
     import jax.numpy as jnp
@@ -452,11 +470,7 @@ def run(config, args, log=print) -> dict:
     rate = None
     for pos in range(progress["done_tasks"], len(tasks)):
         task = tasks[pos]
-        slot = train.agent_slot(config, pos)
-        k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
-        carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent), env_state=reset_envs(k_env, task),
-                                reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
-                                key=k_carry)
+        carry, slot = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
         curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
                  "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds], "train_success": [[] for _ in seeds],
                  "reward": [[] for _ in seeds]}

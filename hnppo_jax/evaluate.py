@@ -19,9 +19,17 @@ from door_mjx.worlds import eval_world_index
 from hnppo_jax.networks import actor_apply
 
 
+def gaussian_mean_policy(actor_params, obs: jax.Array) -> jax.Array:
+    """Our actors' deterministic action: the Gaussian's mean."""
+    return actor_apply(actor_params, obs)[0]
+
+
 def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
-                  env: DoorEnv | None = None) -> Callable:
+                  env: DoorEnv | None = None, policy: Callable = gaussian_mean_policy) -> Callable:
     """Build ``evaluate(actor_params, task_id) -> {"success", "door_angle", "distance", "nonfinite_resets"}``.
+
+    ``policy(actor_params, obs [n, obs_dim]) -> action [n, action_dim]`` acts (default: our Gaussian's mean;
+    any other policy, e.g. brax's, is scored on the same worlds the same way).
 
     ``success``: fraction of worlds whose door reached the success angle; ``door_angle``: mean over worlds
     of the largest |door angle| reached; ``distance``: mean final hook-to-knob distance (continuous
@@ -40,8 +48,7 @@ def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
 
         def step(c, _):
             s, max_angle, resets = c
-            mean, _ = actor_apply(actor_params, s.obs)
-            s = jax.vmap(env.step)(s, mean)
+            s = jax.vmap(env.step)(s, policy(actor_params, s.obs))
             max_angle = jnp.maximum(max_angle, jnp.abs(s.metrics["door_angle"]))
             return (s, max_angle, resets + s.metrics["nonfinite_resets"]), None
 

@@ -98,3 +98,21 @@ def test_auto_reset_reports_the_ended_episode(cenv):
     assert float(new.done) == 1.0 and float(new.metrics["success"]) == 1.0
     assert float(new.success) == 0.0 and int(new.steps) == 0
     assert not np.allclose(np.asarray(final_obs), np.asarray(new.obs))
+
+
+def test_evaluate_scores_any_policy_on_the_same_worlds(cenv):
+    """make_evaluate's ``policy`` argument: the default is our Gaussian mean; another policy (here: do
+    nothing) is scored on the same held-out worlds, so one that ignores the params gives the same result
+    for any params and a different one from the actor's."""
+    from hnppo_jax.evaluate import gaussian_mean_policy, make_evaluate
+    from hnppo_jax.networks import NetworkSpec, init_actor
+
+    config = EnvConfig(backend="mujoco", episode_length=8)
+    actor = init_actor(jax.random.PRNGKey(0), NetworkSpec())
+    default = jax.jit(make_evaluate(config, 3, 0, cenv))(actor, 0)
+    explicit = jax.jit(make_evaluate(config, 3, 0, cenv, policy=gaussian_mean_policy))(actor, 0)
+    assert default == explicit
+    still = jax.jit(make_evaluate(config, 3, 0, cenv, policy=lambda p, obs: jnp.zeros(obs.shape[:-1] + (ACTION_DIM,))))
+    a, b = still(actor, 0), still(jax.tree_util.tree_map(lambda x: x + 1.0, actor), 0)
+    assert a == b
+    assert float(a["distance"]) != float(default["distance"])  # the policy, not the params, acted

@@ -246,21 +246,22 @@ def test_presets_carry_their_hnppo_optimizer():
     from hnppo_jax.hnppo import HNPPOConfig
 
     cpu = _config("--method", "hnppo").hnppo
-    assert (cpu.adam_flavor, cpu.lr, cpu.max_grad_norm, cpu.beta) == (
-        CPU.hnppo_adam_flavor, CPU.hnppo_lr, CPU.hnppo_max_grad_norm, CPU.hnppo_beta)
+    assert (cpu.adam_flavor, cpu.lr, cpu.max_grad_norm, cpu.beta, cpu.critic_lr) == (
+        CPU.hnppo_adam_flavor, CPU.hnppo_lr, CPU.hnppo_max_grad_norm, CPU.hnppo_beta, CPU.hnppo_critic_lr)
     paper, ref = _config("--method", "hnppo", "--preset", "paper").hnppo, HNPPOConfig()
-    assert (paper.adam_flavor, paper.lr, paper.max_grad_norm, paper.beta) == (
-        ref.adam_flavor, ref.lr, ref.max_grad_norm, ref.beta)
+    assert (paper.adam_flavor, paper.lr, paper.max_grad_norm, paper.beta, paper.critic_lr) == (
+        ref.adam_flavor, ref.lr, ref.max_grad_norm, ref.beta, ref.critic_lr)
     flags = _config("--method", "hnppo-fc", "--adam-flavor", "torch", "--lr", "0.005", "--beta", "0.001").hnppo
     assert (flags.adam_flavor, flags.lr, flags.beta, flags.max_grad_norm) == ("torch", 0.005, 0.001, 0.5)
     assert _config("--method", "hnppo-fc-beta0").hnppo.beta == 0.0
+    assert _config("--method", "hnppo-fc", "--critic-lr", "3e-4").hnppo.critic_lr == 3e-4
     assert _config("--method", "ppo").ppo.lr == 1e-3  # the presets' HN-PPO values never reach the PPO baselines
 
 
 def test_adam_flavor_only_for_hnppo_methods(capsys):
     with pytest.raises(SystemExit):
         _config("--method", "ppo", "--adam-flavor", "optax")
-    assert "--adam-flavor apply to the hnppo methods" in capsys.readouterr().err
+    assert "--adam-flavor/--critic-lr apply to the hnppo methods" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _config("--method", "hnppo", "--adam-flavor", "sgd")
     assert "invalid choice" in capsys.readouterr().err
