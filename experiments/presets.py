@@ -26,6 +26,7 @@ class Preset:
     hnppo_max_grad_norm: float | None = None
     hnppo_beta: float | None = None
     hnppo_critic_lr: float | None = None  # hnppo-fc's fresh critic
+    hnppo_head_lr: float | None = None  # the hypernetwork's output layer (None: hnppo_lr)
     doc: str = ""
 
 

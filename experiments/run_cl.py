@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--eval-every", int), ("--eval-worlds", int), ("--episode-length", int),
                       ("--beta", float), ("--lr", float), ("--max-grad-norm", float), ("--clip", float),
                       ("--ent-coef", float), ("--vf-coef", float), ("--adam-eps", float), ("--gamma", float),
-                      ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int), ("--critic-lr", float),
+                      ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int), ("--critic-lr", float), ("--head-lr", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
@@ -125,7 +125,7 @@ def preset_hnppo_config(preset) -> "HNPPOConfig":
 
     values = {"adam_flavor": preset.hnppo_adam_flavor, "lr": preset.hnppo_lr,
               "max_grad_norm": preset.hnppo_max_grad_norm, "beta": preset.hnppo_beta,
-              "critic_lr": preset.hnppo_critic_lr}
+              "critic_lr": preset.hnppo_critic_lr, "head_lr": preset.hnppo_head_lr}
     return HNPPOConfig(**{k: v for k, v in values.items() if v is not None})
 
 
@@ -184,6 +184,7 @@ def build_config(args, parser):
             adam_eps=pick(args.adam_eps, hn_default.adam_eps),
             adam_flavor=pick(args.adam_flavor, hn_default.adam_flavor),
             critic_lr=pick(args.critic_lr, hn_default.critic_lr),
+            head_lr=pick(args.head_lr, hn_default.head_lr),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
@@ -194,8 +195,9 @@ def build_config(args, parser):
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
         if method not in ("hnppo", "hnppo-fc", "hnppo-fresh") and (beta is not None or args.embedding_dim
-                                                                    or args.adam_flavor or args.critic_lr):
-            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr apply to the hnppo methods, not {method}")
+                                                                    or args.adam_flavor or args.critic_lr
+                                                                    or args.head_lr):
+            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr apply to the hnppo methods, not {method}")
         config = TrainConfig(
             method=method, env=env, hnppo=hn, ppo=ppo, num_envs=num_envs, rollout_steps=rollout,
             updates_per_task=ups, epochs=pick(args.epochs, pre.epochs),

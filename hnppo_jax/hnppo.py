@@ -47,7 +47,11 @@ class HNPPOConfig:
     """HN-PPO hyperparameters; defaults are the paper's (Table 6 and the run configs).
 
     ``generated_critic=True`` is HN-PPO (the hypernetwork generates actor and critic); ``False`` is HN-PPO+fc
-    (a fresh plain critic per task). ``embedding_lr``/``critic_lr`` default to ``lr``. ``lookahead=False``
+    (a fresh plain critic per task). ``embedding_lr``/``critic_lr`` default to ``lr``. ``head_lr`` is the
+    learning rate of the hypernetwork's output layer only (default ``lr``, the reference: one rate for all
+    of theta); with plain Adam a step of the 640x640 hidden layer moves every generated weight ~40x more
+    than the same step of the head, so a separate head rate lets the two move the outputs comparably.
+    ``lookahead=False``
     drops step 4 (dTheta = 0), an ablation, not the reference.
     """
 
@@ -59,6 +63,7 @@ class HNPPOConfig:
     lr: float = 0.005
     embedding_lr: float | None = None
     critic_lr: float | None = None
+    head_lr: float | None = None
     adam_eps: float = 1e-5
     adam_flavor: str = "torch"
     beta: float = 0.001
@@ -76,6 +81,8 @@ class HNPPOConfig:
             _check_positive("embedding_lr", self.embedding_lr)
         if self.critic_lr is not None:
             _check_positive("critic_lr", self.critic_lr)
+        if self.head_lr is not None:
+            _check_positive("head_lr", self.head_lr)
         _check_positive("adam_eps", self.adam_eps, allow_zero=True)
         _check_positive("beta", self.beta, allow_zero=True)
         _check_positive("max_grad_norm", self.max_grad_norm)
@@ -117,8 +124,14 @@ class HNPPOOptimizers:
 def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
     """Three separate Adams (the reference keeps one per parameter group; all restart every task)."""
     adam = lambda lr: make_adam(lr, eps=config.adam_eps, flavor=config.adam_flavor)
+    theta_opt = adam(config.lr)
+    if config.head_lr is not None:
+        # Labels by the hypernetwork's layer names (hypernet.HyperNetwork: hidden_<i>, head).
+        labels = lambda theta: {name: jax.tree_util.tree_map(lambda _: "head" if name == "head" else "hidden", sub)
+                                for name, sub in theta.items()}
+        theta_opt = optax.multi_transform({"head": adam(config.head_lr), "hidden": theta_opt}, labels)
     return HNPPOOptimizers(
-        theta=adam(config.lr),
+        theta=theta_opt,
         embedding=adam(config.lr if config.embedding_lr is None else config.embedding_lr),
         critic=adam(config.lr if config.critic_lr is None else config.critic_lr))
 

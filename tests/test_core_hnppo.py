@@ -198,6 +198,8 @@ def test_config_validation():
         HNPPOConfig(adam_flavor="sgd")
     with pytest.raises(ValueError, match="embedding_dim"):
         HNPPOConfig(embedding_dim=0)
+    with pytest.raises(ValueError, match="head_lr"):
+        HNPPOConfig(head_lr=0.0)
     with pytest.raises(ValueError, match="loss"):
         HNPPOConfig(loss={"clip_eps": 0.3})
     cfg = HNPPOConfig()
@@ -205,3 +207,21 @@ def test_config_validation():
     assert cfg.hypernet_spec.n_outputs == 10829
     with pytest.raises(ValueError, match="task_id"):
         start_task(None, 6, jax.random.PRNGKey(0), cfg)
+
+
+def test_head_lr_steps_the_output_layer_at_its_own_rate():
+    """head_lr: the head's Adam step is head_lr, the hidden layers' lr, with one optimizer state for theta
+    (so the lookahead and the update step take it as before)."""
+    cfg = HNPPOConfig(network=TINY, hypernet_hidden=(16, 16), max_tasks=3, adam_flavor="optax", lr=1e-6,
+                      head_lr=1e-3, max_grad_norm=0.5, beta=1.0)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    ones = jax.tree_util.tree_map(jnp.ones_like, state.theta)
+    updates, _ = make_optimizers(cfg).theta.update(ones, state.theta_opt_state, state.theta)
+    steps = {name: float(jnp.max(jnp.abs(layer["kernel"]))) for name, layer in updates.items()}
+    assert steps["head"] == pytest.approx(1e-3, rel=1e-3)
+    assert steps["hidden_0"] == pytest.approx(1e-6, rel=1e-3) and steps["hidden_1"] == pytest.approx(1e-6, rel=1e-3)
+    new, m = jax.jit(make_update_step(cfg))(state, _batch(jax.random.PRNGKey(2)))
+    assert int(m["nonfinite"]) == 0
+    moved = {name: float(jnp.max(jnp.abs(new.theta[name]["kernel"] - state.theta[name]["kernel"])))
+             for name in state.theta}
+    assert moved["head"] > 100 * moved["hidden_1"] > 0

@@ -255,13 +255,14 @@ def test_presets_carry_their_hnppo_optimizer():
     assert (flags.adam_flavor, flags.lr, flags.beta, flags.max_grad_norm) == ("torch", 0.005, 0.001, 0.5)
     assert _config("--method", "hnppo-fc-beta0").hnppo.beta == 0.0
     assert _config("--method", "hnppo-fc", "--critic-lr", "3e-4").hnppo.critic_lr == 3e-4
+    assert _config("--method", "hnppo", "--head-lr", "1e-5").hnppo.head_lr == 1e-5
     assert _config("--method", "ppo").ppo.lr == 1e-3  # the presets' HN-PPO values never reach the PPO baselines
 
 
 def test_adam_flavor_only_for_hnppo_methods(capsys):
     with pytest.raises(SystemExit):
         _config("--method", "ppo", "--adam-flavor", "optax")
-    assert "--adam-flavor/--critic-lr apply to the hnppo methods" in capsys.readouterr().err
+    assert "--adam-flavor/--critic-lr/--head-lr apply to the hnppo methods" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _config("--method", "hnppo", "--adam-flavor", "sgd")
     assert "invalid choice" in capsys.readouterr().err
