@@ -63,7 +63,9 @@ def optimizer_summary(r: dict) -> str:
     shape = f"{cfg.get('epochs', '?')}x{cfg.get('minibatches', '?')}"
     if r["method"].startswith("hnppo"):
         h = cfg.get("hnppo", {})
-        return (f"{h.get('adam_flavor', '?')} Adam lr {h.get('lr')}, clip {h.get('max_grad_norm')}, "
+        extra = "".join(f", {name} {h[key]}" for key, name in (("head_lr", "head lr"), ("critic_lr", "critic lr"))
+                        if h.get(key) is not None and (key != "critic_lr" or r["method"] == "hnppo-fc"))
+        return (f"{h.get('adam_flavor', '?')} Adam lr {h.get('lr')}{extra}, clip {h.get('max_grad_norm')}, "
                 f"beta {h.get('beta')}, ent {h.get('loss', {}).get('ent_coef')}, {shape}")
     pc = cfg.get("ppo", {})
     return f"Adam lr {pc.get('lr')}, clip {pc.get('max_grad_norm')}, {shape}"
