@@ -68,7 +68,9 @@ def optimizer_summary(r: dict) -> str:
         return (f"{h.get('adam_flavor', '?')} Adam lr {h.get('lr')}{extra}, clip {h.get('max_grad_norm')}, "
                 f"beta {h.get('beta')}, ent {h.get('loss', {}).get('ent_coef')}, {shape}")
     pc = cfg.get("ppo", {})
-    return f"Adam lr {pc.get('lr')}, clip {pc.get('max_grad_norm')}, {shape}"
+    loss = pc.get("loss", {})
+    return (f"Adam lr {pc.get('lr')}, clip {pc.get('max_grad_norm')}, ratio clip {loss.get('clip_eps')}, "
+            f"ent {loss.get('ent_coef')}, {shape}")
 
 
 def _seed_mean(values):
