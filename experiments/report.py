@@ -74,7 +74,8 @@ def optimizer_summary(r: dict) -> str:
 
 
 def _seed_mean(values):
-    return [sum(v) / len(v) for v in zip(*values)] if values else []
+    """Element-wise mean over the seed axis (the first) of nested lists."""
+    return [_seed_mean(list(v)) if isinstance(v[0], list) else sum(v) / len(v) for v in zip(*values)] if values else []
 
 
 def _last_mean(values) -> float:
@@ -117,8 +118,8 @@ def render(runs: list[dict]) -> str:
               "| run | " + " | ".join(f"task {t}" for t in all_tasks) + " | mean |",
               "|---|" + "---|" * (len(all_tasks) + 1)]
     for r in runs:
-        n_seeds = len(r["accuracy_matrix"])
-        diag = {t: sum(m[i][i] for m in r["accuracy_matrix"]) / n_seeds for i, t in enumerate(r["tasks"])}
+        R = _seed_mean(r["accuracy_matrix"])
+        diag = {t: R[i][i] for i, t in enumerate(r["tasks"])}
         paper = PAPER.get(r["label"], {}).get("per_task")
         cells = []
         for t in all_tasks:
@@ -142,14 +143,13 @@ def render(runs: list[dict]) -> str:
         lines.append(f"| {r['label']} `{r['folder']}` | " + " | ".join(cells) + " |")
     multi = [r for r in runs if len(r["tasks"]) > 1]
     for r in multi:
-        n_seeds = len(r["accuracy_matrix"])
+        R = _seed_mean(r["accuracy_matrix"])
         n = len(r["tasks"])
         lines += ["", f"## R matrix of {r['label']} `{r['folder']}` (row: after training task; column: evaluated "
                   "task; mean over seeds)", "", "| after \\ on | " + " | ".join(f"task {t}" for t in r["tasks"]) + " |",
                   "|---|" + "---|" * n]
         for i, ti in enumerate(r["tasks"]):
-            row = [sum(m[i][j] for m in r["accuracy_matrix"]) / n_seeds for j in range(n)]
-            lines.append(f"| task {ti} | " + " | ".join(f"{v:.2f}" for v in row) + " |")
+            lines.append(f"| task {ti} | " + " | ".join(f"{v:.2f}" for v in R[i]) + " |")
     lines += ["", "The paper's numbers are over all six tasks with 12M-24M policy steps per task; a run over "
               "fewer tasks or a smaller budget is not the same experiment.", ""]
     return "\n".join(lines)
@@ -166,7 +166,7 @@ def plot_curves(runs: list[dict], path: Path) -> None:
         offset = 0
         for c in r.get("curves", []):
             steps = [offset + s for s in c["env_steps"]]
-            mean = [sum(v) / len(v) for v in zip(*c["success"])] if c["success"] else []
+            mean = _seed_mean(c["success"])
             ax.plot(steps, mean, label=f"{r['label']} task {c['task']}")
             offset = steps[-1] if steps else offset
     ax.set_xlabel("policy steps (per seed, tasks in sequence)")

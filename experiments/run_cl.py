@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--eval-every", int), ("--eval-worlds", int), ("--episode-length", int),
                       ("--beta", float), ("--lr", float), ("--max-grad-norm", float), ("--clip", float),
                       ("--ent-coef", float), ("--vf-coef", float), ("--adam-eps", float), ("--gamma", float),
-                      ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int), ("--critic-lr", float), ("--head-lr", float),
+                      ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
+                      ("--critic-lr", float), ("--head-lr", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
@@ -134,7 +135,7 @@ def build_config(args, parser):
     from door_mjx.env import EnvConfig
     from hnppo_jax.hnppo import HNPPOConfig
     from hnppo_jax.ppo_agent import PPOAgentConfig
-    from hnppo_jax.train import TrainConfig
+    from hnppo_jax.train import HN_METHODS, TrainConfig
 
     if args.method not in METHOD_CHOICES:
         parser.error(f"unknown method {args.method!r}; choose one of {', '.join(METHOD_CHOICES)}")
@@ -194,9 +195,8 @@ def build_config(args, parser):
             ppo_default, lr=pick(args.lr, ppo_default.lr),
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
-        if method not in ("hnppo", "hnppo-fc", "hnppo-fresh") and (beta is not None or args.embedding_dim
-                                                                    or args.adam_flavor or args.critic_lr
-                                                                    or args.head_lr):
+        hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr)
+        if method not in HN_METHODS and any(v is not None for v in hn_only):
             parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr apply to the hnppo methods, not {method}")
         config = TrainConfig(
             method=method, env=env, hnppo=hn, ppo=ppo, num_envs=num_envs, rollout_steps=rollout,
