@@ -27,6 +27,8 @@ class Preset:
     hnppo_beta: float | None = None
     hnppo_critic_lr: float | None = None  # hnppo-fc's fresh critic
     hnppo_head_lr: float | None = None  # the hypernetwork's output layer (None: hnppo_lr)
+    hnppo_hnet_init: str | None = None
+    hnppo_update_rule: str | None = None
     doc: str = ""
 
 

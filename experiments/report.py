@@ -65,8 +65,12 @@ def optimizer_summary(r: dict) -> str:
         h = cfg.get("hnppo", {})
         extra = "".join(f", {name} {h[key]}" for key, name in (("head_lr", "head lr"), ("critic_lr", "critic lr"))
                         if h.get(key) is not None and (key != "critic_lr" or r["method"] == "hnppo-fc"))
-        return (f"{h.get('adam_flavor', '?')} Adam lr {h.get('lr')}{extra}, clip {h.get('max_grad_norm')}, "
-                f"beta {h.get('beta')}, ent {h.get('loss', {}).get('ent_coef')}, {shape}")
+        rule = h.get("update_rule", "paper")
+        init = h.get("hnet_init", "torch")
+        where = "on the generated network, head solved" if rule == "output" else "on theta"
+        return (f"{rule} rule, {init} init: {h.get('adam_flavor', '?')} Adam lr {h.get('lr')} {where}{extra}, "
+                f"clip {h.get('max_grad_norm')}, beta {h.get('beta')}, ent {h.get('loss', {}).get('ent_coef')}, "
+                f"{shape}")
     pc = cfg.get("ppo", {})
     loss = pc.get("loss", {})
     return (f"Adam lr {pc.get('lr')}, clip {pc.get('max_grad_norm')}, ratio clip {loss.get('clip_eps')}, "
@@ -88,6 +92,61 @@ def _steps_to(curve: dict, level: float) -> str:
         if v >= level:
             return f"{steps:,}"
     return "-"
+
+
+def steps_to_level(curve: dict, level: float = 0.9) -> list:
+    """Per seed: policy steps into the task at its first evaluation with success >= ``level`` (None: never)."""
+    out = []
+    for seed_curve in curve["success"]:
+        hit = next((s for s, v in zip(curve["env_steps"], seed_curve) if v >= level), None)
+        out.append(hit)
+    return out
+
+
+def pace_table(runs: list[dict], level: float = 0.9) -> list[str]:
+    """Per task: steps to ``level`` of every run (mean +- SEM over the seeds that got there, and how many
+    did), and each hypernetwork run's ratio to the plain-PPO run (``ppo``, a fresh agent per task)."""
+    import numpy as np
+
+    base = next((r for r in runs if r["label"] == "ppo"), None)
+    tasks = sorted({c["task"] for r in runs for c in r.get("curves", [])})
+    if not tasks:
+        return []
+
+    def per_task(r):
+        return {c["task"]: steps_to_level(c, level) for c in r.get("curves", [])}
+
+    table = {r["folder"]: per_task(r) for r in runs}
+
+    def cell(hits):
+        got = [h for h in hits if h is not None]
+        if not got:
+            return f"- (0/{len(hits)})", None
+        mean = float(np.mean(got))
+        sem = float(np.std(got) / np.sqrt(len(got)))
+        return f"{mean / 1e6:.2f}M +- {sem / 1e6:.2f}M ({len(got)}/{len(hits)})", mean
+
+    lines = ["", f"## Steps to {level} per task (millions of policy steps into the task; mean +- SEM over the "
+             f"seeds that reached it, and how many did)", ""]
+    others = [r for r in runs if r is not base]
+    head = ["task"] + ([f"ppo `{base['folder']}`"] if base else []) + [f"{r['label']} `{r['folder']}`" for r in others]
+    lines += ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for t in tasks:
+        row = [str(t)]
+        base_mean = None
+        if base:
+            text, base_mean = cell(table[base["folder"]].get(t, [])) if t in table[base["folder"]] else ("", None)
+            row.append(text)
+        for r in others:
+            if t not in table[r["folder"]]:
+                row.append("")
+                continue
+            text, mean = cell(table[r["folder"]][t])
+            if base_mean and mean and all(h is not None for h in table[r["folder"]][t]):
+                text += f", {mean / base_mean:.2f}x ppo"
+            row.append(text)
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
 
 
 def _fmt(x, digits=2):
@@ -113,6 +172,7 @@ def render(runs: list[dict]) -> str:
             lines.append(f"| {r['label']} `{r['folder']}` | {c['task']} | {_steps_to(c, 0.9)} | "
                          f"{_last_mean(c.get('success')):.2f} | {_last_mean(c.get('train_success')):.3f} | "
                          f"{_last_mean(c.get('reward')):.2f} |")
+    lines += pace_table(runs)
     all_tasks = sorted({t for r in runs for t in r["tasks"]})
     lines += ["", "## After-training success per task (R[i][i], mean over seeds; paper in parentheses)", "",
               "| run | " + " | ".join(f"task {t}" for t in all_tasks) + " | mean |",

@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--critic-lr", float), ("--head-lr", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
+    g.add_argument("--hnet-init", choices=("torch", "bias", "hyperfan"), default=None,
+                   help="HN-PPO's hypernetwork init: torch (the reference), bias (head emits PPO's init), hyperfan")
+    g.add_argument("--update-rule", choices=("paper", "output"), default=None,
+                   help="HN-PPO's step: paper (Adam on every hypernetwork weight + lookahead regularizer) or "
+                        "output (PPO's Adam on the generated network, solved into the head with earlier "
+                        "tasks held; hnppo_jax/head_step.py)")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
                    help="HN-PPO's Adam: torch (the reference, eps before bias correction) or optax")
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
@@ -126,7 +132,8 @@ def preset_hnppo_config(preset) -> "HNPPOConfig":
 
     values = {"adam_flavor": preset.hnppo_adam_flavor, "lr": preset.hnppo_lr,
               "max_grad_norm": preset.hnppo_max_grad_norm, "beta": preset.hnppo_beta,
-              "critic_lr": preset.hnppo_critic_lr, "head_lr": preset.hnppo_head_lr}
+              "critic_lr": preset.hnppo_critic_lr, "head_lr": preset.hnppo_head_lr,
+              "hnet_init": preset.hnppo_hnet_init, "update_rule": preset.hnppo_update_rule}
     return HNPPOConfig(**{k: v for k, v in values.items() if v is not None})
 
 
@@ -185,7 +192,9 @@ def build_config(args, parser):
             adam_eps=pick(args.adam_eps, hn_default.adam_eps),
             adam_flavor=pick(args.adam_flavor, hn_default.adam_flavor),
             critic_lr=pick(args.critic_lr, hn_default.critic_lr),
-            head_lr=pick(args.head_lr, hn_default.head_lr),
+            head_lr=pick(args.head_lr, None if args.update_rule == "output" else hn_default.head_lr),
+            hnet_init=pick(args.hnet_init, hn_default.hnet_init),
+            update_rule=pick(args.update_rule, hn_default.update_rule),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
@@ -195,9 +204,11 @@ def build_config(args, parser):
             ppo_default, lr=pick(args.lr, ppo_default.lr),
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
-        hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr)
+        hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
+                   args.update_rule)
         if method not in HN_METHODS and any(v is not None for v in hn_only):
-            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr apply to the hnppo methods, not {method}")
+            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
+                         f"apply to the hnppo methods, not {method}")
         config = TrainConfig(
             method=method, env=env, hnppo=hn, ppo=ppo, num_envs=num_envs, rollout_steps=rollout,
             updates_per_task=ups, epochs=pick(args.epochs, pre.epochs),

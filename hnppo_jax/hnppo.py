@@ -8,6 +8,10 @@ Per minibatch (SPEC section 3, steps 1-6):
   5. the output regularizer's gradient w.r.t. theta at theta + dTheta, added UNCLIPPED to theta's gradient;
   6. step theta's Adam (and the fresh critic's).
 
+That is ``update_rule="paper"``. ``update_rule="output"`` (:mod:`hnppo_jax.head_step`) steps the generated
+network of the current task with PPO's own optimizer and solves that step into the hypernetwork's head so
+that the lookahead regularizer is zero (every earlier task's generated network restored to its target).
+
 The task id is traced data (``state.task_id``), embeddings/targets are fixed-size arrays, so one compiled
 update serves every task. A non-finite loss/gradient skips the whole step (params and optimizer states
 stay as they were) and is counted in the metrics and in ``state.skipped_steps``.
@@ -24,8 +28,10 @@ import optax
 from flax import struct
 
 from hnppo_jax.guards import tree_select
-from hnppo_jax.hypernet import HypernetSpec, generate_params, hypernet_init, record_targets
-from hnppo_jax.networks import NetworkSpec, Params, init_critic
+from hnppo_jax.head_step import solve_head_step
+from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, generate_params, hypernet_init, last_hidden,
+                                record_targets)
+from hnppo_jax.networks import NetworkSpec, Params, init_critic, unflatten_target
 from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
 from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
 from hnppo_jax.regularizer import output_regularizer
@@ -33,6 +39,8 @@ from hnppo_jax.regularizer import output_regularizer
 LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
 
 HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
+
+UPDATE_RULES = ("paper", "output")
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> None:
@@ -53,6 +61,13 @@ class HNPPOConfig:
     than the same step of the head, so a separate head rate lets the two move the outputs comparably.
     ``lookahead=False``
     drops step 4 (dTheta = 0), an ablation, not the reference.
+
+    ``hnet_init`` is one of ``hypernet.HNET_INITS`` (``torch``: the reference). ``update_rule="output"``
+    (:mod:`hnppo_jax.head_step`) makes ``lr`` / ``adam_flavor`` / ``adam_eps`` / ``max_grad_norm`` the
+    generated network's own optimizer (PPO's: clip, then Adam over the generated numbers), solves its step
+    into the head with the earlier tasks' outputs held at their targets (``head_ridge``: the solve's
+    relative ridge), and keeps the hidden layers and embeddings fixed (``head_lr``/``embedding_lr`` do not
+    apply; beta only scales the reported ``reg_loss``, which the solve drives to ~0).
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -70,6 +85,9 @@ class HNPPOConfig:
     max_grad_norm: float = 1e-4
     lookahead: bool = True
     loss: PPOLossConfig = HNPPO_LOSS
+    hnet_init: str = "torch"
+    update_rule: str = "paper"
+    head_ridge: float = 1e-6
 
     def __post_init__(self):
         if not isinstance(self.network, NetworkSpec):
@@ -90,6 +108,14 @@ class HNPPOConfig:
             raise ValueError(f"HNPPOConfig.adam_flavor must be one of {ADAM_FLAVORS}, got {self.adam_flavor!r}")
         if not isinstance(self.loss, PPOLossConfig):
             raise ValueError(f"HNPPOConfig.loss must be a PPOLossConfig, got {type(self.loss).__name__}")
+        if self.hnet_init not in HNET_INITS:
+            raise ValueError(f"HNPPOConfig.hnet_init must be one of {HNET_INITS}, got {self.hnet_init!r}")
+        if self.update_rule not in UPDATE_RULES:
+            raise ValueError(f"HNPPOConfig.update_rule must be one of {UPDATE_RULES}, got {self.update_rule!r}")
+        _check_positive("head_ridge", self.head_ridge)
+        if self.update_rule == "output" and (self.head_lr is not None or self.embedding_lr is not None):
+            raise ValueError("HNPPOConfig: head_lr/embedding_lr do not apply with update_rule='output' (the head "
+                             "is solved, hidden layers and embeddings stay fixed)")
         object.__setattr__(self, "hypernet_hidden", tuple(self.hypernet_hidden))
         _ = self.hypernet_spec  # building it validates embedding_dim and hypernet_hidden (HypernetSpec's checks)
 
@@ -108,7 +134,7 @@ class HNPPOState:
     target_mask: jax.Array             # [max_tasks] bool, t < task_id
     task_id: jax.Array                 # int32 scalar, the current task
     critic: Params | None              # fresh critic (HN-PPO+fc) or None
-    theta_opt_state: Any
+    theta_opt_state: Any               # over theta ("paper"), or over the generated vector ("output")
     embedding_opt_state: Any           # Adam state of the current embedding row only
     critic_opt_state: Any
     skipped_steps: jax.Array           # int32, non-finite steps skipped since init
@@ -122,7 +148,11 @@ class HNPPOOptimizers:
 
 
 def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
-    """Three separate Adams (the reference keeps one per parameter group; all restart every task)."""
+    """Three separate Adams (the reference keeps one per parameter group; all restart every task).
+
+    Under ``update_rule="output"`` the ``theta`` optimizer is the generated network's own Adam: its state
+    lives over the flat generated vector of the current task, not over theta.
+    """
     adam = lambda lr: make_adam(lr, eps=config.adam_eps, flavor=config.adam_flavor)
     theta_opt = adam(config.lr)
     if config.head_lr is not None:
@@ -143,7 +173,7 @@ def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
     """
     spec = config.hypernet_spec
     theta_key, critic_key = jax.random.split(key)
-    theta = hypernet_init(theta_key, spec)
+    theta = hypernet_init(theta_key, spec, config.hnet_init)
     opts = make_optimizers(config)
     embeddings = jnp.zeros((config.max_tasks, config.embedding_dim), jnp.float32)
     critic = None if config.generated_critic else init_critic(critic_key, config.network)
@@ -155,10 +185,16 @@ def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
         target_mask=jnp.zeros((config.max_tasks,), bool),
         task_id=jnp.zeros((), jnp.int32),
         critic=critic,
-        theta_opt_state=opts.theta.init(theta),
+        theta_opt_state=_theta_opt_init(opts, theta, config),
         embedding_opt_state=opts.embedding.init(embeddings[0]),
         critic_opt_state=None if critic is None else opts.critic.init(critic),
         skipped_steps=jnp.zeros((), jnp.int32))
+
+
+def _theta_opt_init(opts: HNPPOOptimizers, theta: Params, config: HNPPOConfig) -> Any:
+    if config.update_rule == "output":
+        return opts.theta.init(jnp.zeros((config.hypernet_spec.n_outputs,), jnp.float32))
+    return opts.theta.init(theta)
 
 
 def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, config: HNPPOConfig) -> HNPPOState:
@@ -186,7 +222,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         target_mask=mask,
         task_id=task_id,
         critic=critic,
-        theta_opt_state=opts.theta.init(state.theta),
+        theta_opt_state=_theta_opt_init(opts, state.theta, config),
         embedding_opt_state=opts.embedding.init(row),
         critic_opt_state=None if critic is None else opts.critic.init(critic))
 
@@ -215,9 +251,11 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
     ``loss_fn(actor_params, critic_params, batch) -> (loss, aux_dict)``; by default the PPO loss of
     ``config.loss``. ``batch`` is any pytree the loss understands (:class:`ppo.PPOBatch` by default).
     """
+    loss_fn = make_ppo_loss(config.loss) if loss_fn is None else loss_fn
+    if config.update_rule == "output":
+        return _make_output_update_step(config, loss_fn)
     spec = config.hypernet_spec
     opts = make_optimizers(config)
-    loss_fn = make_ppo_loss(config.loss) if loss_fn is None else loss_fn
 
     def objective(theta, embedding, critic, batch):
         generated = generate_params(theta, embedding, spec)
@@ -272,6 +310,62 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         new_state = new_state.replace(skipped_steps=state.skipped_steps + nonfinite)
         metrics = {"loss": loss, **aux, "grad_norm": grad_norm, "clipped_grad_norm": clipped_norm,
                    "reg_loss": reg_loss, "reg_grad_norm": reg_grad_norm, "nonfinite": nonfinite}
+        return new_state, metrics
+
+    return update_step
+
+
+def _make_output_update_step(config: HNPPOConfig, loss_fn: LossFn) -> Callable:
+    """``update_rule="output"``: PPO's step on the current task's generated network, solved into the head."""
+    spec = config.hypernet_spec
+    opts = make_optimizers(config)
+
+    def objective(out, critic, batch):
+        generated = unflatten_target(out, spec.target, spec.generated_critic)
+        critic_params = generated["critic"] if config.generated_critic else critic
+        return loss_fn(generated["actor"], critic_params, batch)
+
+    def update_step(state: HNPPOState, batch: Any) -> tuple[HNPPOState, dict]:
+        task_id = state.task_id
+        kernel, bias = state.theta["head"]["kernel"], state.theta["head"]["bias"]
+        # The features of every slot are fixed under this rule; one matmul gives every slot's output.
+        features = last_hidden(state.theta, state.embeddings)  # [S, H]
+        outputs = features @ kernel + bias  # [S, n_outputs]
+        out = outputs[task_id]
+
+        # 1.-2. PPO's gradient and clip, on the generated network itself (and the fresh critic).
+        (loss, aux), grads = jax.value_and_grad(objective, argnums=(0, 1), has_aux=True)(out, state.critic, batch)
+        (g_out, g_critic), grad_norm = clip_by_joint_norm(grads, config.max_grad_norm)
+        clipped_norm = optax.tree.norm((g_out, g_critic))
+        # 4. the generated network's step (PPO's Adam), then the head change that realizes it with every
+        # earlier task's output restored to its target: the lookahead regularizer at zero.
+        u, theta_opt_state = opts.theta.update(g_out, state.theta_opt_state, out)
+        slots = jnp.arange(state.embeddings.shape[0])
+        earlier = jnp.logical_and(state.target_mask, slots < task_id)
+        current = slots == task_id
+        desired = jnp.where(earlier[:, None], state.targets - outputs, 0.0)
+        desired = jnp.where(current[:, None], u[None, :], desired)
+        d_kernel, d_bias, achieved = solve_head_step(features, earlier | current, desired, config.head_ridge)
+        theta = {**state.theta, "head": {"kernel": kernel + d_kernel, "bias": bias + d_bias}}
+        residual = jnp.where(earlier[:, None], state.targets - (outputs + achieved), 0.0)
+        n_tasks = jnp.maximum(task_id.astype(jnp.float32), 1.0)
+        reg_loss = config.beta * jnp.sum(residual * residual) / n_tasks
+        restore_norm = jnp.sqrt(jnp.sum(jnp.where(earlier[:, None], desired, 0.0) ** 2))
+
+        critic, critic_opt_state = state.critic, state.critic_opt_state
+        if not config.generated_critic:
+            critic_update, critic_opt_state = opts.critic.update(g_critic, state.critic_opt_state, state.critic)
+            critic = optax.apply_updates(state.critic, critic_update)
+
+        finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
+                  & jnp.isfinite(restore_norm))
+        stepped = state.replace(theta=theta, critic=critic, theta_opt_state=theta_opt_state,
+                                critic_opt_state=critic_opt_state)
+        new_state = tree_select(finite, stepped, state)
+        nonfinite = jnp.logical_not(finite).astype(jnp.int32)
+        new_state = new_state.replace(skipped_steps=state.skipped_steps + nonfinite)
+        metrics = {"loss": loss, **aux, "grad_norm": grad_norm, "clipped_grad_norm": clipped_norm,
+                   "reg_loss": reg_loss, "reg_grad_norm": restore_norm, "nonfinite": nonfinite}
         return new_state, metrics
 
     return update_step

@@ -4,8 +4,18 @@ Reference architecture: embedding (8) -> Dense 640 ReLU -> Dense 640 ReLU -> one
 tensor. One linear layer split into pieces is the same function with the same initialization (every head has
 fan-in 640), so a single output Dense is used and the result is split by :func:`networks.unflatten_target`.
 
-Every weight and bias starts U(-1/sqrt(fan_in), +1/sqrt(fan_in)), which is PyTorch's ``nn.Linear`` default;
-Flax's default (lecun normal, zero bias) would start the generated weights far from the reference's.
+Initializations (``HNET_INITS``, :func:`hypernet_init`'s ``init``):
+
+- ``torch`` (the reference): every weight and bias U(-1/sqrt(fan_in), +1/sqrt(fan_in)), PyTorch's
+  ``nn.Linear`` default. The generated weights then have about the same spread (~0.1) whatever the target
+  layer's fan-in, and the policy's mean layer is far from PPO's near-zero start (SPEC section 7).
+- ``bias`` (Beck et al., CoRL 2022, "Bias-HyperInit"): hidden layers as ``torch``, head kernel 0 and head bias
+  = the flat PPO init of the target networks (``networks.init_actor`` / ``init_critic``: orthogonal, mean
+  layer gain 0.01), so every embedding starts at exactly PPO's own initial actor and critic.
+- ``hyperfan`` (Chang, Flokas, Lipson, ICLR 2020, hyperfan-in): hidden layers as ``torch``, head bias 0, and
+  each head column drawn N(0, s^2 / (d * E[h^2])) so that a generated weight of a target layer has PPO's
+  init variance s^2 = gain^2 / max(fan_in, fan_out) (d: the last hidden width, E[h^2]: its second moment over N(0, 1)
+  embeddings, measured at init); columns that generate target biases and the log-std start at 0, as PPO's.
 
 Embeddings are not part of ``theta``: they live in a fixed-size array ``[max_tasks, embedding_dim]`` so that
 one compiled program serves every task index (the task id is traced data).
@@ -21,7 +31,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from hnppo_jax.networks import NetworkSpec, Params, target_size, unflatten_target
+from hnppo_jax.networks import (NetworkSpec, Params, flatten_target, init_actor, init_critic, target_shapes,
+                                target_size, unflatten_target)
+
+HNET_INITS = ("torch", "bias", "hyperfan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,10 +102,69 @@ def _module(spec: HypernetSpec) -> HyperNetwork:
     return HyperNetwork(n_outputs=spec.n_outputs, hidden=spec.hidden)
 
 
-def hypernet_init(key: jax.Array, spec: HypernetSpec) -> Params:
-    """Hypernetwork weights ``theta`` (embeddings excluded)."""
+def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Params:
+    """Hypernetwork weights ``theta`` (embeddings excluded); ``init`` is one of :data:`HNET_INITS`."""
+    if init not in HNET_INITS:
+        raise ValueError(f"unknown hypernetwork init {init!r}; expected one of {HNET_INITS}")
+    torch_key, target_key = jax.random.split(key)
     dummy = jnp.zeros((spec.embedding_dim,), jnp.float32)
-    return _module(spec).init(key, dummy)["params"]
+    theta = _module(spec).init(torch_key if init != "torch" else key, dummy)["params"]
+    if init == "torch":
+        return theta
+    theta = jax.tree_util.tree_map(lambda x: x, dict(theta))  # a plain, mutable copy of the top level
+    kernel_shape = theta["head"]["kernel"].shape
+    if init == "bias":
+        theta["head"] = {"kernel": jnp.zeros(kernel_shape, jnp.float32),
+                         "bias": ppo_init_flat(target_key, spec)}
+        return theta
+    # hyperfan-in: per generated number, the std that PPO's init gives that target tensor.
+    col_std = _ppo_init_std(spec)
+    feat_key, kernel_key = jax.random.split(target_key)
+    probe = jax.random.normal(feat_key, (256, spec.embedding_dim), jnp.float32)
+    h = last_hidden(theta, probe)
+    second_moment = jnp.maximum(jnp.mean(h * h), 1e-12)
+    scale = col_std / jnp.sqrt(kernel_shape[0] * second_moment)
+    theta["head"] = {"kernel": jax.random.normal(kernel_key, kernel_shape, jnp.float32) * scale[None, :],
+                     "bias": jnp.zeros((kernel_shape[1],), jnp.float32)}
+    return theta
+
+
+def ppo_init_flat(key: jax.Array, spec: HypernetSpec) -> jax.Array:
+    """The flat vector of PPO's own initial actor (+ critic), in the hypernetwork's output order."""
+    actor_key, critic_key = jax.random.split(key)
+    target = {"actor": init_actor(actor_key, spec.target)}
+    if spec.generated_critic:
+        target["critic"] = init_critic(critic_key, spec.target)
+    return flatten_target(target, spec.target, spec.generated_critic)
+
+
+def _ppo_init_std(spec: HypernetSpec) -> jax.Array:
+    """``[n_outputs]``: std of PPO's init per generated number; 0 for biases and the log-std."""
+    pieces = []
+    for path, shape in target_shapes(spec.target, spec.generated_critic).items():
+        n = math.prod(shape)
+        if path.endswith("/weight"):
+            gain = 0.01 if path.startswith("actor/mean/") else math.sqrt(2.0)  # init_actor / init_critic
+            # an orthogonal [out, in] matrix times gain has entries of variance gain^2 / max(out, in)
+            pieces.append(jnp.full((n,), gain / math.sqrt(max(shape)), jnp.float32))
+        else:
+            pieces.append(jnp.zeros((n,), jnp.float32))
+    return jnp.concatenate(pieces)
+
+
+def last_hidden(theta: Params, embedding: jax.Array) -> jax.Array:
+    """The last hidden activation ``[..., hidden[-1]]`` of the hypernetwork (the features its head reads).
+
+    The same function as :class:`HyperNetwork` up to the head: ``hypernet_apply(theta, e) ==
+    last_hidden(theta, e) @ head.kernel + head.bias`` (tested).
+    """
+    x = embedding
+    i = 0
+    while f"hidden_{i}" in theta:
+        layer = theta[f"hidden_{i}"]
+        x = nn.relu(x @ layer["kernel"] + layer["bias"])
+        i += 1
+    return x
 
 
 def hypernet_apply(theta: Params, embedding: jax.Array, spec: HypernetSpec) -> jax.Array:

@@ -1,0 +1,200 @@
+"""Hypernetwork inits (torch / bias / hyperfan) and the ``output`` update rule (head solved in output space)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hnppo_jax.head_step import solve_head_step, spd_solve
+from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task, task_params
+from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, generate_params, hypernet_apply, hypernet_init,
+                                last_hidden, ppo_init_flat)
+from hnppo_jax.networks import NetworkSpec, flatten_target, init_actor, init_critic
+from hnppo_jax.ppo import PPOBatch, make_ppo_loss
+from hnppo_jax.ppo_agent import PPOAgentConfig, make_ppo_optimizer
+
+TINY = NetworkSpec(obs_dim=3, action_dim=2, hidden=(4,))
+B = 8
+
+
+def _batch(key):
+    ks = jax.random.split(key, 6)
+    return PPOBatch(obs=jax.random.normal(ks[0], (B, 3)), actions=jax.random.normal(ks[1], (B, 2)),
+                    old_log_probs=jax.random.normal(ks[2], (B,)) - 3.0, old_values=jax.random.normal(ks[3], (B,)),
+                    advantages=jax.random.normal(ks[4], (B,)), returns=jax.random.normal(ks[5], (B,)))
+
+
+# ------------------------------------------------------------------------------------------------ inits
+
+
+@pytest.mark.parametrize("init", HNET_INITS)
+def test_head_is_a_linear_function_of_the_last_hidden_features(init):
+    spec = HypernetSpec(target=TINY, hidden=(16, 16))
+    theta = hypernet_init(jax.random.PRNGKey(0), spec, init)
+    e = jax.random.normal(jax.random.PRNGKey(1), (3, 8))
+    direct = hypernet_apply(theta, e, spec)
+    via = last_hidden(theta, e) @ theta["head"]["kernel"] + theta["head"]["bias"]
+    np.testing.assert_allclose(np.asarray(via), np.asarray(direct), rtol=1e-5, atol=1e-6)
+
+
+def test_bias_init_generates_ppos_own_init_for_every_embedding():
+    spec = HypernetSpec()  # the reference sizes
+    key = jax.random.PRNGKey(3)
+    theta = hypernet_init(key, spec, "bias")
+    assert float(jnp.max(jnp.abs(theta["head"]["kernel"]))) == 0.0
+    e = jax.random.normal(jax.random.PRNGKey(4), (2, 8))
+    out = hypernet_apply(theta, e, spec)
+    np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(out[1]))
+    gen = generate_params(theta, e[0], spec)
+    # same orthogonal gains as networks.init_actor / init_critic: mean layer ~0.01 scale, hidden sqrt(2).
+    w_mean = np.asarray(gen["actor"]["mean"]["weight"])
+    np.testing.assert_allclose(np.linalg.svd(w_mean, compute_uv=False), 0.01, rtol=1e-4)
+    np.testing.assert_allclose(np.linalg.svd(np.asarray(gen["critic"]["hidden_1"]["weight"]), compute_uv=False),
+                               np.sqrt(2.0), rtol=1e-4)
+    assert float(jnp.max(jnp.abs(gen["actor"]["log_std"]))) == 0.0
+    np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(ppo_init_flat(jax.random.split(key)[1], spec)))
+
+
+def test_hyperfan_init_gives_each_target_layer_ppos_init_scale():
+    spec = HypernetSpec()
+    theta = hypernet_init(jax.random.PRNGKey(5), spec, "hyperfan")
+    ref = {"actor": init_actor(jax.random.PRNGKey(6), spec.target),
+           "critic": init_critic(jax.random.PRNGKey(7), spec.target)}
+    stds = {"hidden_0": [], "mean": []}
+    for i in range(8):
+        gen = generate_params(theta, jax.random.normal(jax.random.PRNGKey(100 + i), (8,)), spec)
+        stds["hidden_0"].append(float(jnp.std(gen["actor"]["hidden_0"]["weight"])))
+        stds["mean"].append(float(jnp.std(gen["actor"]["mean"]["weight"])))
+        assert float(jnp.max(jnp.abs(gen["actor"]["hidden_0"]["bias"]))) == 0.0
+    for layer in stds:
+        want = float(jnp.std(ref["actor"][layer]["weight"]))
+        assert 0.6 * want < np.median(stds[layer]) < 1.5 * want, (layer, stds[layer], want)
+    # the torch init does not: its mean layer is ~10x PPO's and more
+    torch_gen = generate_params(hypernet_init(jax.random.PRNGKey(5), spec, "torch"), jnp.ones((8,)), spec)
+    assert float(jnp.std(torch_gen["actor"]["mean"]["weight"])) > 10 * float(jnp.std(ref["actor"]["mean"]["weight"]))
+
+
+def test_bad_init_and_rule_names_are_clear_errors():
+    with pytest.raises(ValueError, match="hypernetwork init"):
+        hypernet_init(jax.random.PRNGKey(0), HypernetSpec(target=TINY), "xavier")
+    with pytest.raises(ValueError, match="hnet_init"):
+        HNPPOConfig(hnet_init="xavier")
+    with pytest.raises(ValueError, match="update_rule"):
+        HNPPOConfig(update_rule="sgd")
+    with pytest.raises(ValueError, match="head_ridge"):
+        HNPPOConfig(head_ridge=0.0)
+    with pytest.raises(ValueError, match="do not apply"):
+        HNPPOConfig(update_rule="output", head_lr=1e-5)
+
+
+# ------------------------------------------------------------------------------------------ the solve
+
+
+def test_solve_head_step_meets_every_active_row_and_is_minimum_norm():
+    feats = jax.nn.relu(jax.random.normal(jax.random.PRNGKey(0), (5, 32)))
+    active = jnp.array([True, True, True, False, False])
+    desired = jax.random.normal(jax.random.PRNGKey(1), (5, 7))
+    d_k, d_b, achieved = solve_head_step(feats, active, desired, ridge=1e-9)
+    real = feats @ d_k + d_b
+    np.testing.assert_allclose(np.asarray(real[:3]), np.asarray(desired[:3]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(achieved[:3]), np.asarray(real[:3]), atol=1e-4)
+    # minimum norm: the step lies in the span of the active rows' augmented features
+    aug = np.concatenate([np.asarray(feats[:3]), np.ones((3, 1))], 1)
+    step = np.concatenate([np.asarray(d_k), np.asarray(d_b)[None]], 0)
+    proj = aug.T @ np.linalg.lstsq(aug.T, step, rcond=None)[0]
+    np.testing.assert_allclose(proj, step, atol=1e-4)
+    g = np.asarray(jax.random.normal(jax.random.PRNGKey(2), (4, 4)))
+    g = g @ g.T + np.eye(4)
+    rhs = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (4, 3)))
+    np.testing.assert_allclose(np.asarray(spd_solve(jnp.asarray(g), jnp.asarray(rhs))), np.linalg.solve(g, rhs),
+                               rtol=1e-4, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------- the update rule
+
+
+def _output_config(generated_critic=True, **kw):
+    return HNPPOConfig(network=TINY, generated_critic=generated_critic, hypernet_hidden=(16, 16), max_tasks=3,
+                       hnet_init="bias", update_rule="output", lr=1e-3, max_grad_norm=0.5, adam_flavor="torch",
+                       beta=5.0, **kw)
+
+
+@pytest.fixture(scope="module")
+def output_rule():
+    cfg = _output_config()
+    step = jax.jit(make_update_step(cfg))
+    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
+    return cfg, step, start
+
+
+def test_output_rule_moves_the_generated_network_exactly_as_ppos_adam_moves_its_own(output_rule):
+    cfg, step, start = output_rule
+    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
+    spec = cfg.hypernet_spec
+    # PPO's own agent on the same starting network, loss and minibatches: same optimizer settings.
+    ppo_cfg = PPOAgentConfig(network=TINY, lr=cfg.lr, max_grad_norm=cfg.max_grad_norm, adam_eps=cfg.adam_eps,
+                             adam_flavor=cfg.adam_flavor, loss=cfg.loss)
+    ppo_opt = make_ppo_optimizer(ppo_cfg)
+    loss = make_ppo_loss(cfg.loss)
+    params = task_params(state, 0, cfg)
+    opt_state = ppo_opt.init(params)
+    for i in range(3):
+        batch = _batch(jax.random.PRNGKey(10 + i))
+        state, m = step(state, batch)
+        assert int(m["nonfinite"]) == 0
+        grads = jax.grad(lambda p: loss(p[0], p[1], batch)[0])(params)
+        updates, opt_state = ppo_opt.update(grads, opt_state, params)
+        params = jax.tree_util.tree_map(jnp.add, params, updates)
+        got = flatten_target({"actor": task_params(state, 0, cfg)[0], "critic": task_params(state, 0, cfg)[1]},
+                             TINY, True)
+        want = flatten_target({"actor": params[0], "critic": params[1]}, TINY, True)
+        moved = float(jnp.max(jnp.abs(want - ppo_init_flat(jax.random.split(jax.random.PRNGKey(0))[0], spec))))
+        assert moved > 1e-4  # it did move
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-5 * (i + 1))
+
+
+def test_output_rule_holds_earlier_tasks_and_learns_the_new_one(output_rule):
+    cfg, step, start = output_rule
+    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
+    for i in range(3):
+        state, _ = step(state, _batch(jax.random.PRNGKey(20 + i)))
+    state = start(state, 1, jax.random.PRNGKey(2))
+    for i in range(3):
+        state, _ = step(state, _batch(jax.random.PRNGKey(30 + i)))
+    state = start(state, 2, jax.random.PRNGKey(3))
+    spec = cfg.hypernet_spec
+    before = jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings)
+    theta0 = state.theta
+    for i in range(5):
+        state, m = step(state, _batch(jax.random.PRNGKey(40 + i)))
+        assert float(m["reg_loss"]) < 1e-8
+    after = jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings)
+    np.testing.assert_allclose(np.asarray(after[:2]), np.asarray(state.targets[:2]), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(after[:2]), np.asarray(before[:2]), atol=2e-5)
+    assert float(jnp.max(jnp.abs(after[2] - before[2]))) > 1e-3  # the current task moved
+    # hidden layers and embeddings fixed under this rule; the head carries the change
+    np.testing.assert_array_equal(np.asarray(state.theta["hidden_0"]["kernel"]),
+                                  np.asarray(theta0["hidden_0"]["kernel"]))
+    assert float(jnp.max(jnp.abs(state.theta["head"]["kernel"] - theta0["head"]["kernel"]))) > 0
+
+
+def test_output_rule_skips_a_nonfinite_step(output_rule):
+    cfg, step, start = output_rule
+    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
+    bad = _batch(jax.random.PRNGKey(5))
+    bad = dataclasses.replace(bad, advantages=bad.advantages.at[0].set(jnp.nan)) \
+        if dataclasses.is_dataclass(bad) else bad._replace(advantages=bad.advantages.at[0].set(jnp.nan))
+    new, m = step(state, bad)
+    assert int(m["nonfinite"]) == 1 and int(new.skipped_steps) == 1
+    np.testing.assert_array_equal(np.asarray(new.theta["head"]["kernel"]), np.asarray(state.theta["head"]["kernel"]))
+
+
+def test_output_rule_with_a_fresh_critic_steps_the_critic():
+    cfg = _output_config(generated_critic=False, critic_lr=1e-3)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    new, m = jax.jit(make_update_step(cfg))(state, _batch(jax.random.PRNGKey(2)))
+    assert int(m["nonfinite"]) == 0 and int(new.critic_opt_state.count) == 1
+    assert float(jnp.max(jnp.abs(new.critic["value"]["weight"] - state.critic["value"]["weight"]))) > 0
+    assert state.theta_opt_state.mu.shape == (cfg.hypernet_spec.n_outputs,)
