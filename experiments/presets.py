@@ -39,25 +39,29 @@ PAPER = Preset(
     updates_per_task=(366, 366, 366, 366, 732, 732),
     epochs=10, minibatches=256, eval_every=6, eval_worlds=100)
 
-# cpu: the default, sized for this 2-core machine. 128 envs x 128 steps = 16,384 policy steps per update,
-# 4 epochs x 4 minibatches of 4,096; 96 updates = 1.57M policy steps per task (tasks 4-5: 144 updates,
-# 2.36M), a 100-world evaluation every 12 updates; 11.0M policy steps for tasks 0-5.
+# cpu: the default, sized for this 2-core machine and chosen by time to 0.9, not by steps/s.
+# 128 envs x 128 steps = 16,384 policy steps per update, 4 epochs x 16 minibatches of 1,024 (4 x 4 made plain
+# PPO slower to learn: 0.00 success at 1.18M steps on task 0, against 0.99 with 4 x 16; docs/RESULTS.md);
+# 144 updates = 2.36M policy steps per task, 14.2M for tasks 0-5 (the paper: 96M); a 100-world evaluation
+# every 12 updates.
 #
-# HN-PPO's optimizer differs from the paper's here, on purpose. The paper clips the joint gradient to 1e-4
-# over 7.4M weights and steps PyTorch's Adam (eps 1e-5): per-weight gradients (~4e-8) sit far below eps, so
-# it is normalized gradient descent with a fixed step, which needed ~940k minibatch steps per task; this
-# budget has 1,536. Plain Adam (optax) with PPO's usual 0.5 clip instead moves every generated weight by
-# about lr * ||h||_1 through the head plus ~lr * 2,800 through the 640x640 layer (Adam normalizes the
-# rank-one outer-product gradients per entry), so lr 5e-7 to 2e-6 moves the generated policy about as fast
-# as PPO's lr 1e-3 moves its own weights; 1e-5 and 5e-5 made training worse (docs/runs/tune-task0, listed
-# in docs/RESULTS.md). hnppo-fc's fresh critic is a plain critic and gets PPO's lr 1e-3. beta keeps the
-# paper's balance of regularizer to clipped PPO gradient: 0.001 * 0.5 / 1e-4 = 5.
-CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(96, 96, 96, 96, 144, 144),
-             epochs=4, minibatches=4, eval_every=12, eval_worlds=100,
-             hnppo_adam_flavor="optax", hnppo_lr=2e-6, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
-             hnppo_critic_lr=1e-3,
-             doc="HN-PPO with the cpu preset's optimizer (optax Adam, lr 2e-6, clip 0.5, beta 5, fresh critic lr 1e-3); "
-                 "throughput: python -m experiments.bench_train (docs/BENCHMARKS.md).")
+# HN-PPO here uses the "output" update rule with the "bias" init (hnppo_jax/head_step.py, hypernet.py):
+# every task's generated network starts at PPO's own init, the current task's generated network takes
+# exactly PPO's step (clip 0.5, PyTorch-form Adam at lr 1e-3, the baselines' settings), and the step is solved
+# into the hypernetwork's head with every earlier task's generated network restored to its recorded target
+# (the lookahead output regularizer at zero). Why not the paper's rule on this budget: it is normalized
+# gradient descent with a fixed small step that needed ~940k minibatch steps per task (this budget has
+# 9,216), and with plain Adam on every hypernetwork weight the head's per-entry normalization moves every
+# task together (the tuning runs in docs/runs/tune-task0; SPEC section 7). beta only scales the reported
+# reg_loss under the output rule. `--update-rule paper` restores the paper's step; on this preset pass
+# `--lr 2e-6 --adam-flavor optax --hnet-init torch` with it for the previous cpu settings.
+CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6,
+             epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
+             hnppo_adam_flavor="torch", hnppo_lr=1e-3, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
+             hnppo_critic_lr=1e-3, hnppo_hnet_init="bias", hnppo_update_rule="output",
+             doc="HN-PPO with the output update rule and the bias init (PPO's Adam, lr 1e-3, clip 0.5, on the "
+                 "generated network; fresh critic lr 1e-3); throughput: python -m experiments.bench_train "
+                 "(docs/BENCHMARKS.md).")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,

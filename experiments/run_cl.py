@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--beta", float), ("--lr", float), ("--max-grad-norm", float), ("--clip", float),
                       ("--ent-coef", float), ("--vf-coef", float), ("--adam-eps", float), ("--gamma", float),
                       ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
-                      ("--critic-lr", float), ("--head-lr", float),
+                      ("--critic-lr", float), ("--head-lr", float), ("--head-bias-lr", float),
+                      ("--hidden-lr", float), ("--embedding-lr", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
     g.add_argument("--hnet-init", choices=("torch", "bias", "hyperfan"), default=None,
@@ -193,6 +194,7 @@ def build_config(args, parser):
             adam_flavor=pick(args.adam_flavor, hn_default.adam_flavor),
             critic_lr=pick(args.critic_lr, hn_default.critic_lr),
             head_lr=pick(args.head_lr, None if args.update_rule == "output" else hn_default.head_lr),
+            head_bias_lr=args.head_bias_lr, hidden_lr=args.hidden_lr, embedding_lr=args.embedding_lr,
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
@@ -205,7 +207,7 @@ def build_config(args, parser):
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
         hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
-                   args.update_rule)
+                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr)
         if method not in HN_METHODS and any(v is not None for v in hn_only):
             parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
                          f"apply to the hnppo methods, not {method}")

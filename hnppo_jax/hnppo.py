@@ -79,6 +79,8 @@ class HNPPOConfig:
     embedding_lr: float | None = None
     critic_lr: float | None = None
     head_lr: float | None = None
+    head_bias_lr: float | None = None
+    hidden_lr: float | None = None
     adam_eps: float = 1e-5
     adam_flavor: str = "torch"
     beta: float = 0.001
@@ -99,8 +101,9 @@ class HNPPOConfig:
             _check_positive("embedding_lr", self.embedding_lr)
         if self.critic_lr is not None:
             _check_positive("critic_lr", self.critic_lr)
-        if self.head_lr is not None:
-            _check_positive("head_lr", self.head_lr)
+        for name in ("head_lr", "head_bias_lr", "hidden_lr"):
+            if getattr(self, name) is not None:
+                _check_positive(name, getattr(self, name))
         _check_positive("adam_eps", self.adam_eps, allow_zero=True)
         _check_positive("beta", self.beta, allow_zero=True)
         _check_positive("max_grad_norm", self.max_grad_norm)
@@ -113,9 +116,10 @@ class HNPPOConfig:
         if self.update_rule not in UPDATE_RULES:
             raise ValueError(f"HNPPOConfig.update_rule must be one of {UPDATE_RULES}, got {self.update_rule!r}")
         _check_positive("head_ridge", self.head_ridge)
-        if self.update_rule == "output" and (self.head_lr is not None or self.embedding_lr is not None):
-            raise ValueError("HNPPOConfig: head_lr/embedding_lr do not apply with update_rule='output' (the head "
-                             "is solved, hidden layers and embeddings stay fixed)")
+        group_rates = (self.head_lr, self.head_bias_lr, self.hidden_lr, self.embedding_lr)
+        if self.update_rule == "output" and any(v is not None for v in group_rates):
+            raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
+                             "update_rule='output' (the head is solved, hidden layers and embeddings stay fixed)")
         object.__setattr__(self, "hypernet_hidden", tuple(self.hypernet_hidden))
         _ = self.hypernet_spec  # building it validates embedding_dim and hypernet_hidden (HypernetSpec's checks)
 
@@ -155,15 +159,39 @@ def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
     """
     adam = lambda lr: make_adam(lr, eps=config.adam_eps, flavor=config.adam_flavor)
     theta_opt = adam(config.lr)
-    if config.head_lr is not None:
+    if any(v is not None for v in (config.head_lr, config.head_bias_lr, config.hidden_lr)):
+        pick = lambda v, d: d if v is None else v
+        head_lr = pick(config.head_lr, config.lr)
+        rates = {"hidden": pick(config.hidden_lr, config.lr), "head_kernel": head_lr,
+                 "head_bias": pick(config.head_bias_lr, head_lr)}
         # Labels by the hypernetwork's layer names (hypernet.HyperNetwork: hidden_<i>, head).
-        labels = lambda theta: {name: jax.tree_util.tree_map(lambda _: "head" if name == "head" else "hidden", sub)
+        labels = lambda theta: {name: ({"kernel": "head_kernel", "bias": "head_bias"} if name == "head" else
+                                       jax.tree_util.tree_map(lambda _: "hidden", sub))
                                 for name, sub in theta.items()}
-        theta_opt = optax.multi_transform({"head": adam(config.head_lr), "hidden": theta_opt}, labels)
+        theta_opt = optax.multi_transform({k: adam(v) for k, v in rates.items()}, labels)
     return HNPPOOptimizers(
         theta=theta_opt,
         embedding=adam(config.lr if config.embedding_lr is None else config.embedding_lr),
         critic=adam(config.lr if config.critic_lr is None else config.critic_lr))
+
+
+def paced_rates(theta: Params, pace: float, spec: HypernetSpec, key: jax.Array | None = None,
+                n_probe: int = 256) -> dict:
+    """Per-group Adam rates under the paper's rule such that one step moves the generated numbers by about
+    ``pace`` (PPO's lr: how far PPO's Adam moves each of its own weights in a step).
+
+    Under Adam every entry moves by about its rate per step, so a step of the head moves each generated
+    number by ``head_bias_lr + head_lr * ||h||_1`` (h: the last hidden features, >= 0 after ReLU; the
+    kernel's per-entry steps all share the sign of the output's gradient). Half the pace goes to each:
+    ``head_bias_lr = pace / 2``, ``head_lr = pace / (2 E||h||_1)`` over N(0, 1) embeddings. A hidden-layer
+    step moves every generated number together along at most ``hidden[-1]`` directions (SPEC section 7), so
+    it gets ``pace * 1e-4``; the embedding ``pace / 10`` (SPEC's measured probe: 1e-7 and 1e-4 at pace 1e-3).
+    """
+    key = jax.random.PRNGKey(0) if key is None else key
+    h = last_hidden(theta, jax.random.normal(key, (n_probe, spec.embedding_dim), jnp.float32))
+    h_l1 = float(jnp.mean(jnp.sum(jnp.abs(h), axis=-1)))
+    return {"head_bias_lr": pace / 2.0, "head_lr": pace / (2.0 * max(h_l1, 1e-12)), "hidden_lr": pace * 1e-4,
+            "embedding_lr": pace / 10.0}
 
 
 def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:

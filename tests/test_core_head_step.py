@@ -87,6 +87,8 @@ def test_bad_init_and_rule_names_are_clear_errors():
         HNPPOConfig(head_ridge=0.0)
     with pytest.raises(ValueError, match="do not apply"):
         HNPPOConfig(update_rule="output", head_lr=1e-5)
+    with pytest.raises(ValueError, match="hidden_lr must be > 0"):
+        HNPPOConfig(hidden_lr=-1.0)
 
 
 # ------------------------------------------------------------------------------------------ the solve
@@ -198,3 +200,34 @@ def test_output_rule_with_a_fresh_critic_steps_the_critic():
     assert int(m["nonfinite"]) == 0 and int(new.critic_opt_state.count) == 1
     assert float(jnp.max(jnp.abs(new.critic["value"]["weight"] - state.critic["value"]["weight"]))) > 0
     assert state.theta_opt_state.mu.shape == (cfg.hypernet_spec.n_outputs,)
+
+
+def test_paced_rates_move_the_generated_network_at_ppos_pace_under_the_paper_rule():
+    """Paper rule, bias init, per-group rates from ``paced_rates``: the first step moves each generated number
+    by about the pace, as PPO's first Adam step moves each of its weights by its lr."""
+    from hnppo_jax.hnppo import paced_rates
+
+    base = HNPPOConfig(network=TINY, hypernet_hidden=(16, 16), max_tasks=3, hnet_init="bias", beta=0.0,
+                       max_grad_norm=0.5, adam_flavor="optax", adam_eps=1e-12)
+    theta = hnppo_init(jax.random.PRNGKey(0), base).theta
+    pace = 1e-3
+    cfg = dataclasses.replace(base, **paced_rates(theta, pace, base.hypernet_spec))
+    assert cfg.head_lr < cfg.head_bias_lr == pace / 2
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    before = flatten_target({"actor": task_params(state, 0, cfg)[0], "critic": task_params(state, 0, cfg)[1]},
+                            TINY, True)
+    new, m = jax.jit(make_update_step(cfg))(state, _batch(jax.random.PRNGKey(2)))
+    after = flatten_target({"actor": task_params(new, 0, cfg)[0], "critic": task_params(new, 0, cfg)[1]}, TINY, True)
+    moved = np.abs(np.asarray(after - before))
+    # PPO's first Adam step moves every weight with a nonzero gradient by its lr; here by ~pace (the features'
+    # L1 norm varies a little per embedding around its mean).
+    active = moved > 0
+    assert active.mean() > 0.5
+    assert 0.7 * pace < np.median(moved[active]) < 1.3 * pace
+    # with one rate for all of theta (lr = pace, the reference) the head alone moves them (1 + ||h||_1)x more
+    one_rate = dataclasses.replace(base, lr=pace)
+    s1 = start_task(hnppo_init(jax.random.PRNGKey(0), one_rate), 0, jax.random.PRNGKey(1), one_rate)
+    n1, _ = jax.jit(make_update_step(one_rate))(s1, _batch(jax.random.PRNGKey(2)))
+    a1 = flatten_target({"actor": task_params(n1, 0, one_rate)[0], "critic": task_params(n1, 0, one_rate)[1]},
+                        TINY, True)
+    assert np.median(np.abs(np.asarray(a1 - before))[active]) > 2 * pace  # (1 + ||h||_1) x pace; 640 wide: ~100x

@@ -90,6 +90,21 @@ def test_seeds_differ_from_one_compile(runs):
     assert run_cl.eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
 
 
+OUTPUT_RULE = ["--update-rule", "output", "--hnet-init", "bias", "--lr", "1e-3", "--max-grad-norm", "0.5",
+               "--adam-flavor", "torch"]
+
+
+def test_output_rule_study_holds_the_first_task(tmp_path):
+    """The output update rule end to end: after task 1, task 0's deterministic evaluation is unchanged."""
+    out = tmp_path / "out-rule"
+    _run(out, "hnppo", *OUTPUT_RULE)
+    r = _load(out)
+    assert r["config"]["hnppo"]["update_rule"] == "output" and r["nonfinite_updates"] == [0, 0]
+    angle = np.asarray(r["door_angle_matrix"])  # [seeds, after task i, on task j]
+    np.testing.assert_allclose(angle[:, 1, 0], angle[:, 0, 0], rtol=1e-3, atol=1e-5)
+    assert np.all(angle[:, 0, 0] > 0)
+
+
 def test_same_seed_twice_identical(runs):
     root, outs = runs
     again = root / "hnppo-again"
@@ -164,10 +179,14 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     r = _load(outs["hnppo"])
     acc = np.mean([cl_metrics(m)["accuracy"] for m in r["accuracy_matrix"]])
     assert f"{acc:.3f} +- " in text and "(0.81)" in text  # ours next to the paper's A for HN-PPO
-    assert text.count("| hnppo `") == 4 and text.count("| ppo `") == 4  # success, metrics, 2 curve rows
+    # success, metrics, 2 curve rows, and the steps-to-0.9 table's header
+    assert text.count("| hnppo `") == 5 and text.count("| ppo `") == 5
     assert "steps to 0.9" in text and f"R matrix of hnppo `{outs['hnppo']}`" in text
     h = r["config"]["hnppo"]
-    assert f"{h['adam_flavor']} Adam lr {h['lr']}, clip {h['max_grad_norm']}, beta {h['beta']}" in text
+    rule = "on the generated network, head solved" if h["update_rule"] == "output" else "on theta"
+    assert (f"{h['update_rule']} rule, {h['hnet_init']} init: {h['adam_flavor']} Adam lr {h['lr']} {rule}, "
+            f"clip {h['max_grad_norm']}, beta {h['beta']}") in text
+    assert "## Steps to 0.9 per task" in text
     with pytest.raises(SystemExit, match="results.json not found"):
         report.main([str(tmp_path / "nothing")])
 
@@ -255,14 +274,44 @@ def test_presets_carry_their_hnppo_optimizer():
     assert (flags.adam_flavor, flags.lr, flags.beta, flags.max_grad_norm) == ("torch", 0.005, 0.001, 0.5)
     assert _config("--method", "hnppo-fc-beta0").hnppo.beta == 0.0
     assert _config("--method", "hnppo-fc", "--critic-lr", "3e-4").hnppo.critic_lr == 3e-4
-    assert _config("--method", "hnppo", "--head-lr", "1e-5").hnppo.head_lr == 1e-5
+    assert _config("--method", "hnppo", "--update-rule", "paper", "--head-lr", "1e-5").hnppo.head_lr == 1e-5
+    paced = _config("--method", "hnppo", "--update-rule", "paper", "--hidden-lr", "1e-7", "--head-bias-lr", "5e-4",
+                    "--embedding-lr", "1e-4").hnppo
+    assert (paced.hidden_lr, paced.head_bias_lr, paced.embedding_lr) == (1e-7, 5e-4, 1e-4)
     assert _config("--method", "ppo").ppo.lr == 1e-3  # the presets' HN-PPO values never reach the PPO baselines
+    rules = _config("--method", "hnppo", "--update-rule", "paper", "--hnet-init", "hyperfan").hnppo
+    assert (rules.update_rule, rules.hnet_init) == ("paper", "hyperfan")
+    assert (paper.update_rule, paper.hnet_init) == ("paper", "torch")  # the paper preset keeps the reference
+
+
+def test_steps_to_level_per_seed_and_the_pace_table():
+    from experiments import report
+
+    curve = {"task": 2, "env_steps": [10, 20, 30], "success": [[0.1, 0.95, 1.0], [0.0, 0.5, 0.9], [0.0, 0.0, 0.2]]}
+    assert report.steps_to_level(curve, 0.9) == [20, 30, None]
+    ppo = {"label": "ppo", "folder": "p", "curves": [dict(curve, success=[[0.9, 1, 1], [0, 0.9, 1]])]}
+    hn = {"label": "hnppo", "folder": "h", "curves": [dict(curve, success=[[0, 0.9, 1], [0, 0, 0.95]])]}
+    text = "\n".join(report.pace_table([hn, ppo]))
+    assert "| 2 | 0.00M +- 0.00M (2/2) | 0.00M +- 0.00M (2/2), 1.67x ppo |" in text  # (20+30)/2 over (10+20)/2
 
 
 def test_adam_flavor_only_for_hnppo_methods(capsys):
     with pytest.raises(SystemExit):
         _config("--method", "ppo", "--adam-flavor", "optax")
-    assert "--adam-flavor/--critic-lr/--head-lr apply to the hnppo methods" in capsys.readouterr().err
+    assert "--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule apply to the hnppo methods" \
+        in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "ppo", "--update-rule", "output")
+    assert "apply to the hnppo methods" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--update-rule", "sgd")
+    assert "invalid choice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--hnet-init", "xavier")
+    assert "invalid choice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a config error is a parser error too
+        _config("--method", "hnppo", "--update-rule", "output", "--head-lr", "1e-5")
+    assert "do not apply with update_rule='output'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _config("--method", "hnppo", "--adam-flavor", "sgd")
     assert "invalid choice" in capsys.readouterr().err
