@@ -99,10 +99,11 @@ def test_output_rule_study_holds_the_first_task(tmp_path):
     out = tmp_path / "out-rule"
     _run(out, "hnppo", *OUTPUT_RULE)
     r = _load(out)
-    assert r["config"]["hnppo"]["update_rule"] == "output" and r["nonfinite_updates"] == [0, 0]
-    angle = np.asarray(r["door_angle_matrix"])  # [seeds, after task i, on task j]
-    np.testing.assert_allclose(angle[:, 1, 0], angle[:, 0, 0], rtol=1e-3, atol=1e-5)
-    assert np.all(angle[:, 0, 0] > 0)
+    assert r["config"]["hnppo"]["update_rule"] == "output" and np.sum(r["nonfinite_updates"]) == 0
+    # the deterministic policy's final hook-to-handle distance, [seeds, after task i, on task j]
+    dist = np.asarray(r["distance_matrix"])
+    np.testing.assert_allclose(dist[:, 1, 0], dist[:, 0, 0], rtol=1e-4)
+    assert np.all(dist[:, 0, 0] > 0) and not np.allclose(dist[:, 0, 1], dist[:, 1, 1], rtol=1e-4)
 
 
 def test_same_seed_twice_identical(runs):
