@@ -231,3 +231,13 @@ def test_paced_rates_move_the_generated_network_at_ppos_pace_under_the_paper_rul
     a1 = flatten_target({"actor": task_params(n1, 0, one_rate)[0], "critic": task_params(n1, 0, one_rate)[1]},
                         TINY, True)
     assert np.median(np.abs(np.asarray(a1 - before))[active]) > 2 * pace  # (1 + ||h||_1) x pace; 640 wide: ~100x
+
+
+@pytest.mark.parametrize("argv,message", [(["--steps", "0"], "--steps must be >= 1"),
+                                          (["--task", "0"], "--task must be in 1..5")])
+def test_probe_interference_refuses_bad_flags(argv, message, capsys):
+    from experiments import probe_interference
+
+    with pytest.raises(SystemExit) as exc:
+        probe_interference.main(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
