@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="hnppo", help=f"one of {', '.join(run_cl.METHOD_CHOICES)} (default hnppo)")
     for flag in ("--num-envs", "--rollout-steps", "--epochs", "--minibatches", "--eval-every", "--eval-worlds"):
         p.add_argument(flag, type=int, default=None, help="default: the preset's")
+    p.add_argument("--update-rule", choices=("paper", "output"), default=None,
+                   help="HN-PPO's update rule (default: the preset's; see run_cl --help)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per figure (medians)")
     p.add_argument("--seeds", type=int, default=3, help="seeds of the vmapped run compared with 1 seed (default 3)")
     p.add_argument("--brax-steps", type=int, default=DEFAULT_BRAX_STEPS,
@@ -104,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physics: auto = MuJoCo C on CPU (via the callback), MJX elsewhere")
     p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: all cores)")
     return p
+
+
+HN_METHOD_NAMES = ("hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
 
 
 def _run_cl_config(args, parser, method):
@@ -119,6 +124,11 @@ def _run_cl_config(args, parser, method):
         v = getattr(args, name)
         if v is not None:
             argv += ["--" + name.replace("_", "-"), str(v)]
+    if args.update_rule is not None and method in HN_METHOD_NAMES:
+        argv += ["--update-rule", args.update_rule]
+        if args.update_rule == "paper" and PRESETS[args.preset].hnppo_update_rule == "output":
+            # the paper rule with the preset's previous optimizer (the output rule's lr is PPO's)
+            argv += ["--lr", "2e-6", "--adam-flavor", "optax", "--hnet-init", "torch"]
     return run_cl.build_config(run_cl.build_parser().parse_args(argv), parser)
 
 
