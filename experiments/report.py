@@ -216,33 +216,70 @@ def render(runs: list[dict]) -> str:
 
 
 def plot_curves(runs: list[dict], path: Path) -> None:
+    """One panel per run of two or more tasks (all runs if none has): each task's eval success (mean over
+    seeds, a band of +- SEM), tasks in sequence, the task boundaries marked. Beside it, ``<path>_R.png``: the
+    mean R matrix of each multi-task run, side by side."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for r in runs:
+    multi = [r for r in runs if len(r["tasks"]) > 1]
+    runs = multi or runs
+
+    fig, axes = plt.subplots(len(runs), 1, figsize=(8, 2.2 * len(runs) + 0.6), squeeze=False)
+    for ax, r in zip(axes[:, 0], runs):
         offset = 0
         for c in r.get("curves", []):
-            steps = [offset + s for s in c["env_steps"]]
-            mean = _seed_mean(c["success"])
-            ax.plot(steps, mean, label=f"{r['label']} task {c['task']}")
-            offset = steps[-1] if steps else offset
-    ax.set_xlabel("policy steps (per seed, tasks in sequence)")
-    ax.set_ylabel("eval success (current task)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.legend(fontsize=7)
+            steps = offset + np.asarray(c["env_steps"], np.float64)
+            y = np.asarray(c["success"], np.float64)  # [seeds, points]
+            mean, sem = y.mean(0), y.std(0) / np.sqrt(y.shape[0])
+            color = f"C{c['task'] % 10}"
+            ax.plot(steps / 1e6, mean, color=color, lw=1.6, label=f"task {c['task']}")
+            ax.fill_between(steps / 1e6, mean - sem, mean + sem, color=color, alpha=0.25, lw=0)
+            offset = steps[-1] if len(steps) else offset
+            ax.axvline(offset / 1e6, color="k", lw=0.5, alpha=0.3)
+        ax.set_title(f"{r['label']} `{r['folder']}` ({len(r['seeds'])} seed{'s' if len(r['seeds']) > 1 else ''})",
+                     fontsize=8)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel("eval success", fontsize=8)
+        ax.legend(fontsize=6, ncol=6, loc="lower right")
+    axes[-1, 0].set_xlabel("policy steps per seed (millions), tasks in sequence")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+    if not multi:
+        return
+    fig, axes = plt.subplots(1, len(multi), figsize=(3.2 * len(multi), 3.2), squeeze=False)
+    for ax, r in zip(axes[0], multi):
+        m = np.asarray(_seed_mean(r["accuracy_matrix"]), np.float64)
+        ax.imshow(m, vmin=0, vmax=1, cmap="viridis")
+        for i in range(m.shape[0]):
+            for j in range(m.shape[1]):
+                ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=6,
+                        color="w" if m[i, j] < 0.5 else "k")
+        ticks = [str(t) for t in r["tasks"]]
+        ax.set_xticks(range(len(ticks)), ticks, fontsize=7)
+        ax.set_yticks(range(len(ticks)), ticks, fontsize=7)
+        ax.set_title(f"{r['label']}\n{r['folder']}", fontsize=7)
+        ax.set_xlabel("evaluated task", fontsize=7)
+    axes[0, 0].set_ylabel("after training task", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(r_matrix_path(path), dpi=100)
+    plt.close(fig)
+
+
+def r_matrix_path(path: Path) -> Path:
+    return path.with_name(path.stem + "_R" + path.suffix)
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders holding results.json")
     p.add_argument("--out", type=Path, default=None, help="write the markdown here (default: print it)")
-    p.add_argument("--plot", type=Path, default=None, help="write a learning-curve PNG here")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="write a learning-curve PNG here (and the R matrices beside it, as <name>_R.png)")
     args = p.parse_args(argv)
     runs = []
     for folder in args.runs:

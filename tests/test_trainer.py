@@ -177,6 +177,7 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     md, png = tmp_path / "RESULTS.md", tmp_path / "curves.png"
     text = report.main([str(outs["hnppo"]), str(outs["ppo"]), "--out", str(md), "--plot", str(png)])
     assert md.read_text() == text and png.stat().st_size > 1000
+    assert report.r_matrix_path(png).stat().st_size > 1000  # the R heatmaps beside the curves
     r = _load(outs["hnppo"])
     acc = np.mean([cl_metrics(m)["accuracy"] for m in r["accuracy_matrix"]])
     assert f"{acc:.3f} +- " in text and "(0.81)" in text  # ours next to the paper's A for HN-PPO
