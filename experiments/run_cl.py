@@ -108,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HN-PPO's step: paper (Adam on every hypernetwork weight + lookahead regularizer) or "
                         "output (PPO's Adam on the generated network, solved into the head with earlier "
                         "tasks held; hnppo_jax/head_step.py)")
+    g.add_argument("--task-start", choices=("drawn", "previous"), default=None,
+                   help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
+                        "the reference) or at the previous task's network (previous; head solve, earlier tasks held)")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
                    help="HN-PPO's Adam: torch (the reference, eps before bias correction) or optax")
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
@@ -197,6 +200,7 @@ def build_config(args, parser):
             head_bias_lr=args.head_bias_lr, hidden_lr=args.hidden_lr, embedding_lr=args.embedding_lr,
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
+            task_start=pick(args.task_start, hn_default.task_start),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
@@ -207,7 +211,7 @@ def build_config(args, parser):
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
         hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
-                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr)
+                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr, args.task_start)
         if method not in HN_METHODS and any(v is not None for v in hn_only):
             parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
                          f"apply to the hnppo methods, not {method}")

@@ -41,6 +41,7 @@ LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
 HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
 
 UPDATE_RULES = ("paper", "output")
+TASK_STARTS = ("drawn", "previous")
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> None:
@@ -68,6 +69,11 @@ class HNPPOConfig:
     into the head with the earlier tasks' outputs held at their targets (``head_ridge``: the solve's
     relative ridge), and keeps the hidden layers and embeddings fixed (``head_lr``/``embedding_lr`` do not
     apply; beta only scales the reported ``reg_loss``, which the solve drives to ~0).
+
+    ``task_start``: where a new task's generated network starts. ``drawn`` (the reference): wherever the
+    hypernetwork maps the new N(0, 1) embedding (after training, a blend of the earlier tasks' weights that
+    need not behave like any of them). ``previous``: exactly the previous task's generated network (as
+    fine-tuning starts), set by one head solve at task start that holds every earlier task at its target.
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -90,6 +96,7 @@ class HNPPOConfig:
     hnet_init: str = "torch"
     update_rule: str = "paper"
     head_ridge: float = 1e-6
+    task_start: str = "drawn"
 
     def __post_init__(self):
         if not isinstance(self.network, NetworkSpec):
@@ -116,6 +123,8 @@ class HNPPOConfig:
         if self.update_rule not in UPDATE_RULES:
             raise ValueError(f"HNPPOConfig.update_rule must be one of {UPDATE_RULES}, got {self.update_rule!r}")
         _check_positive("head_ridge", self.head_ridge)
+        if self.task_start not in TASK_STARTS:
+            raise ValueError(f"HNPPOConfig.task_start must be one of {TASK_STARTS}, got {self.task_start!r}")
         group_rates = (self.head_lr, self.head_bias_lr, self.hidden_lr, self.embedding_lr)
         if self.update_rule == "output" and any(v is not None for v in group_rates):
             raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
@@ -242,8 +251,12 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     row = jnp.where(state.embedding_initialized[task_id], state.embeddings[task_id], drawn)
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
+    theta = state.theta
+    if config.task_start == "previous":
+        theta = _start_at_previous(theta, embeddings, targets, task_id, config)
     critic = None if config.generated_critic else init_critic(critic_key, config.network)
     return state.replace(
+        theta=theta,
         embeddings=embeddings,
         embedding_initialized=state.embedding_initialized.at[task_id].set(True),
         targets=targets,
@@ -253,6 +266,25 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         theta_opt_state=_theta_opt_init(opts, state.theta, config),
         embedding_opt_state=opts.embedding.init(row),
         critic_opt_state=None if critic is None else opts.critic.init(critic))
+
+
+def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array, task_id: jax.Array,
+                       config: HNPPOConfig) -> Params:
+    """The head changed (smallest change) so that task ``task_id`` generates the previous task's recorded
+    network while every earlier task keeps its own; unchanged for task 0."""
+    kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
+    features = last_hidden(theta, embeddings)
+    outputs = features @ kernel + bias
+    slots = jnp.arange(embeddings.shape[0])
+    earlier = slots < task_id
+    current = slots == task_id
+    previous = targets[jnp.maximum(task_id - 1, 0)]
+    desired = jnp.where(earlier[:, None], targets - outputs, 0.0)
+    desired = jnp.where(current[:, None], (previous - outputs[task_id])[None, :], desired)
+    d_kernel, d_bias, _ = solve_head_step(features, earlier | current, desired, config.head_ridge)
+    moved = {"kernel": kernel + d_kernel, "bias": bias + d_bias}
+    head = jax.tree_util.tree_map(lambda new, old: jnp.where(task_id > 0, new, old), moved, theta["head"])
+    return {**theta, "head": head}
 
 
 def task_params(state: HNPPOState, task_id: jax.Array | int, config: HNPPOConfig) -> tuple[Params, Params]:

@@ -241,3 +241,27 @@ def test_probe_interference_refuses_bad_flags(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
         probe_interference.main(argv)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_task_start_previous_starts_the_new_task_at_the_previous_tasks_network():
+    cfg = _output_config(task_start="previous")
+    step = jax.jit(make_update_step(cfg))
+    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
+    spec = cfg.hypernet_spec
+    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
+    theta_before = state.theta
+    for i in range(3):
+        state, _ = step(state, _batch(jax.random.PRNGKey(50 + i)))
+    state = start(state, 1, jax.random.PRNGKey(2))
+    for i in range(3):
+        state, _ = step(state, _batch(jax.random.PRNGKey(60 + i)))
+    state = start(state, 2, jax.random.PRNGKey(3))
+    outs = jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings)
+    np.testing.assert_allclose(np.asarray(outs[2]), np.asarray(state.targets[1]), atol=2e-5)  # task 2 = task 1
+    np.testing.assert_allclose(np.asarray(outs[:2]), np.asarray(state.targets[:2]), atol=2e-5)  # both held
+    assert float(jnp.max(jnp.abs(state.targets[1] - state.targets[0]))) > 1e-4  # they differ
+    # task 0 has no previous task: its start leaves theta as it was
+    first = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
+    np.testing.assert_array_equal(np.asarray(first.theta["head"]["kernel"]), np.asarray(theta_before["head"]["kernel"]))
+    with pytest.raises(ValueError, match="task_start"):
+        HNPPOConfig(task_start="best")

@@ -1,0 +1,117 @@
+"""Train a study's next task from one of its checkpoints with a chosen HN-PPO task start, and print the curve.
+
+    python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4] [--out F]
+
+Loads ``RUN_DIR/checkpoints/after_task_<K>`` (every seed of the study), starts the task at position K + 1
+with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network,
+``hnppo.HNPPOConfig.task_start``) and trains ``--chunks`` evaluation periods with the study's settings,
+printing each period's held-out success per seed and, at the end, the earlier tasks' success (held or not).
+A probe for one hypothesis at a time, not a study: nothing is written into RUN_DIR; ``--out`` writes the JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--after-task", type=int, required=True, help="the checkpoint's task position K")
+    p.add_argument("--task-start", choices=("drawn", "previous"), required=True)
+    p.add_argument("--chunks", type=int, default=4)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    study_path = args.run_dir / "study.json"
+    if not study_path.is_file():
+        p.error(f"{study_path} not found")
+    study = json.loads(study_path.read_text())
+    ck = args.run_dir / "checkpoints" / f"after_task_{args.after_task}"
+    if not (ck.is_dir() and ck.with_suffix(".progress.json").is_file()):
+        p.error(f"{ck} is not a finished checkpoint")
+    if study["method"] not in ("hnppo", "hnppo-fc"):
+        p.error(f"the study's method is {study['method']}; this probe is for hnppo / hnppo-fc")
+    tasks = study["tasks"]
+    pos = args.after_task + 1
+    if pos >= len(tasks):
+        p.error(f"the study has no task after position {args.after_task}")
+    if args.chunks < 1:
+        p.error(f"--chunks must be >= 1, got {args.chunks}")
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from experiments import run_cl
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    # The study's own config, rebuilt from its recorded fields, with the task start replaced.
+    config = _config_from_study(study)
+    config = dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, task_start=args.task_start))
+    seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
+    progs = run_cl.agent_programs(config)
+    chunk = run_cl.chunk_program(config.program_key())
+    reset_envs = run_cl.reset_program(config.env, config.num_envs)
+    evaluate = run_cl.eval_program(config.env, config.eval_worlds, config.eval_seed)
+    agents = progs["init"](seeds_arr)
+    agents, _, _ = run_cl._load_checkpoint(ck, agents, progs["actor"](agents, 0))
+    task = tasks[pos]
+    carry, slot = run_cl.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
+    curve = []
+    start_eval = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))["success"]
+    print(f"task {task} start ({args.task_start}): success {np.round(start_eval, 3).tolist()}", flush=True)
+    for c in range(args.chunks):
+        carry, m = chunk(carry, slot, task)
+        ev = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))
+        steps = (c + 1) * config.eval_every * config.batch_size
+        curve.append({"env_steps": steps, "success": np.asarray(ev["success"]).tolist(),
+                      "train_success": np.asarray(jax.device_get(m["train_success"])).mean(1).tolist()})
+        print(f"task {task} {steps} steps: success {np.round(ev['success'], 3).tolist()} "
+              f"train {np.round(curve[-1]['train_success'], 3).tolist()}", flush=True)
+    held = {}
+    for q in range(pos):
+        ev = jax.device_get(evaluate(progs["actor"](carry.agent, q), tasks[q]))
+        held[str(tasks[q])] = np.asarray(ev["success"]).tolist()
+    print(f"earlier tasks after the probe: {json.dumps(held)}")
+    out = {"run_dir": str(args.run_dir), "after_task": args.after_task, "task": task, "task_start": args.task_start,
+           "seeds": study["seeds"], "start_success": np.asarray(start_eval).tolist(), "curve": curve,
+           "earlier_tasks_success": held}
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=1))
+    print(json.dumps(out))
+    return out
+
+
+def _config_from_study(study: dict):
+    """The TrainConfig recorded in a study.json (dataclasses rebuilt from their asdict form)."""
+    from door_mjx.env import EnvConfig
+    from hnppo_jax.hnppo import HNPPOConfig
+    from hnppo_jax.ppo_agent import PPOAgentConfig
+    from hnppo_jax.train import TrainConfig
+
+    cfg = dict(study["config"])
+
+    def rebuild(cls, d):
+        d = dict(d)
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            v = d[f.name]
+            if dataclasses.is_dataclass(f.default) and isinstance(v, dict):
+                d[f.name] = rebuild(type(f.default), v)
+            elif isinstance(v, list):
+                d[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        return cls(**d)
+
+    return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
+                       hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
+                       **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
+                          if k not in ("method", "env", "hnppo", "ppo")})
+
+
+if __name__ == "__main__":
+    main()
