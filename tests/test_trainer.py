@@ -286,6 +286,18 @@ def test_presets_carry_their_hnppo_optimizer():
     assert (paper.update_rule, paper.hnet_init) == ("paper", "torch")  # the paper preset keeps the reference
 
 
+def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
+    from experiments import probe_task_start
+
+    with pytest.raises(SystemExit):
+        probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous"])
+    assert "study.json not found" in capsys.readouterr().err
+    (tmp_path / "study.json").write_text(json.dumps({"method": "hnppo", "tasks": [0, 1], "config": {}}))
+    with pytest.raises(SystemExit):
+        probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous"])
+    assert "is not a finished checkpoint" in capsys.readouterr().err
+
+
 def test_steps_to_level_per_seed_and_the_pace_table():
     from experiments import report
 
@@ -311,6 +323,10 @@ def test_adam_flavor_only_for_hnppo_methods(capsys):
     with pytest.raises(SystemExit):
         _config("--method", "hnppo", "--hnet-init", "xavier")
     assert "invalid choice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "ppo-finetune", "--task-start", "previous")
+    assert "apply to the hnppo methods" in capsys.readouterr().err
+    assert _config("--method", "hnppo", "--task-start", "previous").hnppo.task_start == "previous"
     with pytest.raises(SystemExit):  # a config error is a parser error too
         _config("--method", "hnppo", "--update-rule", "output", "--head-lr", "1e-5")
     assert "do not apply with update_rule='output'" in capsys.readouterr().err
