@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from hnppo_jax.ppo_agent import PPO_BASELINE_LOSS
+
 
 @dataclasses.dataclass(frozen=True)
 class Preset:
@@ -29,6 +31,9 @@ class Preset:
     hnppo_head_lr: float | None = None  # the hypernetwork's output layer (None: hnppo_lr)
     hnppo_hnet_init: str | None = None
     hnppo_update_rule: str | None = None
+    hnppo_task_start: str | None = None
+    # HN-PPO's loss (None: the paper's, hnppo.HNPPO_LOSS): a hnppo.ppo.PPOLossConfig
+    hnppo_loss: object | None = None
     doc: str = ""
 
 
@@ -46,10 +51,16 @@ PAPER = Preset(
 # every 12 updates.
 #
 # HN-PPO here uses the "output" update rule with the "bias" init (hnppo_jax/head_step.py, hypernet.py):
-# every task's generated network starts at PPO's own init, the current task's generated network takes
+# the first task's generated network starts at PPO's own init, the current task's generated network takes
 # exactly PPO's step (clip 0.5, PyTorch-form Adam at lr 1e-3, the baselines' settings), and the step is solved
 # into the hypernetwork's head with every earlier task's generated network restored to its recorded target
-# (the lookahead output regularizer at zero). Why not the paper's rule on this budget: it is normalized
+# (the lookahead output regularizer at zero). A later task starts at the previous task's generated network
+# ("previous" task start): with the drawn start (where the new N(0, 1) embedding maps, a blend of the earlier
+# tasks' weights) the first lever door stayed at 0.00 for 2.36M steps in all 3 seeds, while the previous
+# start reached 1.00 in 393k steps in one seed of three (docs/runs/probe-task-start). HN-PPO's loss is PPO's
+# (ratio clip 0.2, entropy 0, the max value loss): with the paper's entropy bonus 0.01 the generated log-std
+# grew to +1.3..+1.8 on the rotation axes by the end of the lever task (std 4-6 on actions in [-1, 1]), while
+# PPO's narrowed to -0.6..-1.1. Why not the paper's rule on this budget: it is normalized
 # gradient descent with a fixed small step that needed ~940k minibatch steps per task (this budget has
 # 9,216), and with plain Adam on every hypernetwork weight the head's per-entry normalization moves every
 # task together (the tuning runs in docs/runs/tune-task0; SPEC section 7). beta only scales the reported
@@ -59,8 +70,9 @@ CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6
              epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
              hnppo_adam_flavor="torch", hnppo_lr=1e-3, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
              hnppo_critic_lr=1e-3, hnppo_hnet_init="bias", hnppo_update_rule="output",
-             doc="HN-PPO with the output update rule and the bias init (PPO's Adam, lr 1e-3, clip 0.5, on the "
-                 "generated network; fresh critic lr 1e-3); throughput: python -m experiments.bench_train "
+             hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS,
+             doc="HN-PPO with the output update rule, the bias init and the previous-task start (PPO's Adam, lr "
+                 "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3); throughput: python -m experiments.bench_train "
                  "(docs/BENCHMARKS.md).")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
