@@ -286,6 +286,24 @@ def test_presets_carry_their_hnppo_optimizer():
     assert (paper.update_rule, paper.hnet_init) == ("paper", "torch")  # the paper preset keeps the reference
 
 
+def test_partial_results_of_a_finished_study_equal_its_results(runs, tmp_path, capsys):
+    from experiments import partial_results
+
+    _, outs = runs
+    for method in ("hnppo", "ppo"):
+        part = partial_results.main([str(outs[method]), "--out", str(tmp_path / method)])
+        assert part.pop("partial") == {"done_tasks": 2, "of": 2}
+        assert part == _load(outs[method])
+    with pytest.raises(SystemExit):
+        partial_results.main([str(tmp_path / "none")])
+    assert "study.json not found" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "study.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        partial_results.main([str(tmp_path / "empty")])
+    assert "has no finished task" in capsys.readouterr().err
+
+
 def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
     from experiments import probe_task_start
 
