@@ -365,14 +365,18 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         stepped = state.replace(theta=theta, embeddings=embeddings, critic=critic,
                                 theta_opt_state=theta_opt_state, embedding_opt_state=embedding_opt_state,
                                 critic_opt_state=critic_opt_state)
-        new_state = tree_select(finite, stepped, state)
-        nonfinite = jnp.logical_not(finite).astype(jnp.int32)
-        new_state = new_state.replace(skipped_steps=state.skipped_steps + nonfinite)
-        metrics = {"loss": loss, **aux, "grad_norm": grad_norm, "clipped_grad_norm": clipped_norm,
-                   "reg_loss": reg_loss, "reg_grad_norm": reg_grad_norm, "nonfinite": nonfinite}
-        return new_state, metrics
+        return _guarded(state, stepped, finite, {"loss": loss, **aux, "grad_norm": grad_norm,
+                                                 "clipped_grad_norm": clipped_norm, "reg_loss": reg_loss,
+                                                 "reg_grad_norm": reg_grad_norm})
 
     return update_step
+
+
+def _guarded(state: HNPPOState, stepped: HNPPOState, finite: jax.Array, metrics: dict) -> tuple[HNPPOState, dict]:
+    """``stepped`` if the step was finite, else ``state`` unchanged; the skip counted in both outputs."""
+    nonfinite = jnp.logical_not(finite).astype(jnp.int32)
+    new_state = tree_select(finite, stepped, state).replace(skipped_steps=state.skipped_steps + nonfinite)
+    return new_state, {**metrics, "nonfinite": nonfinite}
 
 
 def _make_output_update_step(config: HNPPOConfig, loss_fn: LossFn) -> Callable:
@@ -421,11 +425,8 @@ def _make_output_update_step(config: HNPPOConfig, loss_fn: LossFn) -> Callable:
                   & jnp.isfinite(restore_norm))
         stepped = state.replace(theta=theta, critic=critic, theta_opt_state=theta_opt_state,
                                 critic_opt_state=critic_opt_state)
-        new_state = tree_select(finite, stepped, state)
-        nonfinite = jnp.logical_not(finite).astype(jnp.int32)
-        new_state = new_state.replace(skipped_steps=state.skipped_steps + nonfinite)
-        metrics = {"loss": loss, **aux, "grad_norm": grad_norm, "clipped_grad_norm": clipped_norm,
-                   "reg_loss": reg_loss, "reg_grad_norm": restore_norm, "nonfinite": nonfinite}
-        return new_state, metrics
+        return _guarded(state, stepped, finite, {"loss": loss, **aux, "grad_norm": grad_norm,
+                                                 "clipped_grad_norm": clipped_norm, "reg_loss": reg_loss,
+                                                 "reg_grad_norm": restore_norm})
 
     return update_step
