@@ -104,11 +104,14 @@ def steps_to_level(curve: dict, level: float = 0.9) -> list:
 
 
 def pace_table(runs: list[dict], level: float = 0.9) -> list[str]:
-    """Per task: steps to ``level`` of every run (mean +- SEM over the seeds that got there, and how many
-    did), and each hypernetwork run's ratio to the plain-PPO run (``ppo``, a fresh agent per task)."""
+    """Per task: steps to ``level`` of every study (mean +- SEM over the seeds that got there, and how many
+    did), and each one's ratio to the first plain-PPO run (``ppo``, a fresh agent per task), shown where
+    every seed of both got there."""
     import numpy as np
 
     base = next((r for r in runs if r["label"] == "ppo"), None)
+    # the studies (two or more tasks) beside the baseline; single-task tuning runs stay in the curve table
+    runs = [r for r in runs if r is base or len(r["tasks"]) > 1] or runs
     tasks = sorted({c["task"] for r in runs for c in r.get("curves", [])})
     if not tasks:
         return []

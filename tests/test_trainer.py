@@ -321,9 +321,12 @@ def test_steps_to_level_per_seed_and_the_pace_table():
 
     curve = {"task": 2, "env_steps": [10, 20, 30], "success": [[0.1, 0.95, 1.0], [0.0, 0.5, 0.9], [0.0, 0.0, 0.2]]}
     assert report.steps_to_level(curve, 0.9) == [20, 30, None]
-    ppo = {"label": "ppo", "folder": "p", "curves": [dict(curve, success=[[0.9, 1, 1], [0, 0.9, 1]])]}
-    hn = {"label": "hnppo", "folder": "h", "curves": [dict(curve, success=[[0, 0.9, 1], [0, 0, 0.95]])]}
-    text = "\n".join(report.pace_table([hn, ppo]))
+    ppo = {"label": "ppo", "folder": "p", "tasks": [2], "curves": [dict(curve, success=[[0.9, 1, 1], [0, 0.9, 1]])]}
+    hn = {"label": "hnppo", "folder": "h", "tasks": [0, 2],
+          "curves": [dict(curve, success=[[0, 0.9, 1], [0, 0, 0.95]])]}
+    tuning = {"label": "hnppo", "folder": "t", "tasks": [2], "curves": [curve]}  # single-task runs: not a column
+    text = "\n".join(report.pace_table([hn, tuning, ppo]))
+    assert "`t`" not in text
     assert "| 2 | 0.00M +- 0.00M (2/2) | 0.00M +- 0.00M (2/2), 1.67x ppo |" in text  # (20+30)/2 over (10+20)/2
 
 
