@@ -108,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HN-PPO's step: paper (Adam on every hypernetwork weight + lookahead regularizer) or "
                         "output (PPO's Adam on the generated network, solved into the head with earlier "
                         "tasks held; hnppo_jax/head_step.py)")
+    g.add_argument("--value-loss", choices=("max", "clipped_mse"), default=None,
+                   help="value loss: max (PPO's) or clipped_mse (the HN-PPO reference's)")
     g.add_argument("--task-start", choices=("drawn", "previous"), default=None,
                    help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
                         "the reference) or at the previous task's network (previous; head solve, earlier tasks held)")
@@ -190,7 +192,8 @@ def build_config(args, parser):
         hn_default, ppo_default = preset_hnppo_config(pre), PPOAgentConfig()
         hn_loss = dataclasses.replace(
             hn_default.loss, clip_eps=pick(args.clip, hn_default.loss.clip_eps),
-            ent_coef=pick(args.ent_coef, hn_default.loss.ent_coef), vf_coef=pick(args.vf_coef, hn_default.loss.vf_coef))
+            ent_coef=pick(args.ent_coef, hn_default.loss.ent_coef), vf_coef=pick(args.vf_coef, hn_default.loss.vf_coef),
+            value_loss=pick(args.value_loss, hn_default.loss.value_loss))
         hn = dataclasses.replace(
             hn_default, lr=pick(args.lr, hn_default.lr), beta=pick(beta, hn_default.beta),
             max_grad_norm=pick(args.max_grad_norm, hn_default.max_grad_norm),
@@ -206,7 +209,8 @@ def build_config(args, parser):
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
             ent_coef=pick(args.ent_coef, ppo_default.loss.ent_coef),
-            vf_coef=pick(args.vf_coef, ppo_default.loss.vf_coef))
+            vf_coef=pick(args.vf_coef, ppo_default.loss.vf_coef),
+            value_loss=pick(args.value_loss, ppo_default.loss.value_loss))
         ppo = dataclasses.replace(
             ppo_default, lr=pick(args.lr, ppo_default.lr),
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),

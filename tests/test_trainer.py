@@ -284,6 +284,8 @@ def test_presets_carry_their_hnppo_optimizer():
     rules = _config("--method", "hnppo", "--update-rule", "paper", "--hnet-init", "hyperfan").hnppo
     assert (rules.update_rule, rules.hnet_init) == ("paper", "hyperfan")
     assert (paper.update_rule, paper.hnet_init) == ("paper", "torch")  # the paper preset keeps the reference
+    assert paper.loss == ref.loss and (paper.task_start, cpu.task_start) == ("drawn", "previous")
+    assert cpu.loss == CPU.hnppo_loss and cpu.loss.ent_coef == 0.0
 
 
 def test_partial_results_of_a_finished_study_equal_its_results(runs, tmp_path, capsys):
@@ -348,6 +350,10 @@ def test_adam_flavor_only_for_hnppo_methods(capsys):
         _config("--method", "ppo-finetune", "--task-start", "previous")
     assert "apply to the hnppo methods" in capsys.readouterr().err
     assert _config("--method", "hnppo", "--task-start", "previous").hnppo.task_start == "previous"
+    assert _config("--method", "hnppo", "--value-loss", "clipped_mse").hnppo.loss.value_loss == "clipped_mse"
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--value-loss", "huber")
+    assert "invalid choice" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a config error is a parser error too
         _config("--method", "hnppo", "--update-rule", "output", "--head-lr", "1e-5")
     assert "do not apply with update_rule='output'" in capsys.readouterr().err
