@@ -157,15 +157,20 @@ def test_output_rule_moves_the_generated_network_exactly_as_ppos_adam_moves_its_
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-5 * (i + 1))
 
 
+def _two_tasks_then_the_third(cfg, step, start, batch_seed):
+    """Three steps on task 0, three on task 1, then the start of task 2 (targets for 0 and 1 recorded)."""
+    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
+    for task in (0, 1):
+        if task:
+            state = start(state, task, jax.random.PRNGKey(1 + task))
+        for i in range(3):
+            state, _ = step(state, _batch(jax.random.PRNGKey(batch_seed + 10 * task + i)))
+    return start(state, 2, jax.random.PRNGKey(3))
+
+
 def test_output_rule_holds_earlier_tasks_and_learns_the_new_one(output_rule):
     cfg, step, start = output_rule
-    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
-    for i in range(3):
-        state, _ = step(state, _batch(jax.random.PRNGKey(20 + i)))
-    state = start(state, 1, jax.random.PRNGKey(2))
-    for i in range(3):
-        state, _ = step(state, _batch(jax.random.PRNGKey(30 + i)))
-    state = start(state, 2, jax.random.PRNGKey(3))
+    state = _two_tasks_then_the_third(cfg, step, start, batch_seed=20)
     spec = cfg.hypernet_spec
     before = jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings)
     theta0 = state.theta
@@ -248,14 +253,8 @@ def test_task_start_previous_starts_the_new_task_at_the_previous_tasks_network()
     step = jax.jit(make_update_step(cfg))
     start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
     spec = cfg.hypernet_spec
-    state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
-    theta_before = state.theta
-    for i in range(3):
-        state, _ = step(state, _batch(jax.random.PRNGKey(50 + i)))
-    state = start(state, 1, jax.random.PRNGKey(2))
-    for i in range(3):
-        state, _ = step(state, _batch(jax.random.PRNGKey(60 + i)))
-    state = start(state, 2, jax.random.PRNGKey(3))
+    theta_before = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1)).theta
+    state = _two_tasks_then_the_third(cfg, step, start, batch_seed=50)
     outs = jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings)
     np.testing.assert_allclose(np.asarray(outs[2]), np.asarray(state.targets[1]), atol=2e-5)  # task 2 = task 1
     np.testing.assert_allclose(np.asarray(outs[:2]), np.asarray(state.targets[:2]), atol=2e-5)  # both held
