@@ -23,7 +23,6 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=None, help="where to write (default: RUN_DIR)")
     args = p.parse_args(argv)
     from experiments import run_cl
-    from experiments.probe_task_start import _config_from_study
 
     study_path = args.run_dir / "study.json"
     if not study_path.is_file():
@@ -34,7 +33,7 @@ def main(argv=None):
     record = json.loads(study_path.read_text())
     progress = json.loads(run_cl._progress_path(ck).read_text())
     k, n = progress["done_tasks"], len(record["tasks"])
-    config = _config_from_study(record)
+    config = run_cl.config_from_study(record)
     for key in ("rows", "door_rows", "dist_rows"):  # [K][seeds][N] -> [K][seeds][K]
         progress[key] = [[seed_row[:k] for seed_row in row] for row in progress[key]]
     part = dict(record, tasks=record["tasks"][:k], partial={"done_tasks": k, "of": n})

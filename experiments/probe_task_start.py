@@ -49,7 +49,7 @@ def main(argv=None):
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     # The study's own config, rebuilt from its recorded fields, with the task start replaced.
-    config = _config_from_study(study)
+    config = run_cl.config_from_study(study)
     config = dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, task_start=args.task_start))
     seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
     progs = run_cl.agent_programs(config)
@@ -84,33 +84,6 @@ def main(argv=None):
         args.out.write_text(json.dumps(out, indent=1))
     print(json.dumps(out))
     return out
-
-
-def _config_from_study(study: dict):
-    """The TrainConfig recorded in a study.json (dataclasses rebuilt from their asdict form)."""
-    from door_mjx.env import EnvConfig
-    from hnppo_jax.hnppo import HNPPOConfig
-    from hnppo_jax.ppo_agent import PPOAgentConfig
-    from hnppo_jax.train import TrainConfig
-
-    cfg = dict(study["config"])
-
-    def rebuild(cls, d):
-        d = dict(d)
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            v = d[f.name]
-            if dataclasses.is_dataclass(f.default) and isinstance(v, dict):
-                d[f.name] = rebuild(type(f.default), v)
-            elif isinstance(v, list):
-                d[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        return cls(**d)
-
-    return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
-                       hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
-                       **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
-                          if k not in ("method", "env", "hnppo", "ppo")})
 
 
 if __name__ == "__main__":

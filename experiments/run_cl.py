@@ -239,6 +239,32 @@ def config_record(config, args) -> dict:
     return json.loads(json.dumps(rec))
 
 
+def config_from_study(study: dict):
+    """The TrainConfig recorded in a study.json (dataclasses rebuilt from their asdict form)."""
+    from door_mjx.env import EnvConfig
+    from hnppo_jax.hnppo import HNPPOConfig
+    from hnppo_jax.ppo_agent import PPOAgentConfig
+    from hnppo_jax.train import TrainConfig
+
+    cfg = dict(study["config"])
+
+    def rebuild(cls, d):
+        d = dict(d)
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            v = d[f.name]
+            if dataclasses.is_dataclass(f.default) and isinstance(v, dict):
+                d[f.name] = rebuild(type(f.default), v)
+            elif isinstance(v, list):
+                d[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        return cls(**d)
+
+    return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
+                       hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
+                       **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
+                          if k not in ("method", "env", "hnppo", "ppo")})
+
 # --------------------------------------------------------------------------------------------- programs
 
 
