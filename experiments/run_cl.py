@@ -239,6 +239,16 @@ def config_record(config, args) -> dict:
     return json.loads(json.dumps(rec))
 
 
+def study_identity(record: dict) -> dict:
+    """The part of a study record that decides its numbers: a plain-PPO method never reads the ``hnppo``
+    section, so a change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
+    from hnppo_jax.train import HN_METHODS
+
+    if record.get("method") in HN_METHODS or not isinstance(record.get("config"), dict):
+        return record
+    return {**record, "config": {k: v for k, v in record["config"].items() if k != "hnppo"}}
+
+
 def config_from_study(study: dict):
     """The TrainConfig recorded in a study.json (dataclasses rebuilt from their asdict form)."""
     from door_mjx.env import EnvConfig
@@ -458,8 +468,9 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
             old = json.loads(study.read_text())
         except (OSError, ValueError):
             parser.error(f"--out {out} holds an unreadable study.json; choose another --out")
-        if old != record:
-            diff = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
+        old, new = study_identity(old), study_identity(record)
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             parser.error(f"--out {out} holds a different study (differs in {', '.join(diff)}); "
                          "choose another --out")
         if not resume:

@@ -170,6 +170,35 @@ def test_out_with_other_study(runs, capsys):
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
 
 
+def test_study_identity_ignores_sections_a_method_never_reads(tmp_path, capsys):
+    """A plain-PPO study resumes after HN-PPO's defaults change; an HN-PPO study does not, nor does a PPO
+    study whose PPO settings changed."""
+    def record(method, *extra):
+        argv = ["--method", method, "--out", str(tmp_path / method), "--tasks", "0,1", "--seeds", "1",
+                "--preset", "smoke", *extra]
+        parser = run_cl.build_parser()
+        args = parser.parse_args(argv)
+        return run_cl.config_record(run_cl.build_config(args, parser), args), parser
+
+    for method, same in (("ppo", True), ("hnppo", False)):
+        old, parser = record(method)
+        out = tmp_path / method
+        out.mkdir()
+        (out / "study.json").write_text(json.dumps(old))
+        changed = json.loads(json.dumps(old))
+        changed["config"]["hnppo"]["lr"] *= 2  # as when HN-PPO's preset moves on
+        if same:
+            run_cl._check_out(out, changed, True, parser)
+        else:
+            with pytest.raises(SystemExit):
+                run_cl._check_out(out, changed, True, parser)
+            assert "holds a different study (differs in config)" in capsys.readouterr().err
+    old, parser = record("ppo")
+    with pytest.raises(SystemExit):
+        run_cl._check_out(tmp_path / "ppo", record("ppo", "--lr", "0.000777")[0], True, parser)
+    assert "differs in config" in capsys.readouterr().err
+
+
 def test_report_renders_tables_from_results(runs, tmp_path):
     from experiments import report
 
