@@ -306,12 +306,13 @@ def reset_program(env_config, num_envs):
 
 
 @functools.lru_cache(maxsize=None)
-def eval_program(env_config, n_worlds, eval_seed):
+def eval_program(env_config, n_worlds, eval_seed, stochastic=False):
     import jax
 
     from hnppo_jax.evaluate import make_evaluate
 
-    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config)), in_axes=(0, None)))
+    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config), stochastic=stochastic),
+                            in_axes=(0, None)))
 
 
 @functools.lru_cache(maxsize=None)

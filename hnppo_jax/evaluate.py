@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from door_mjx.env import DoorEnv, EnvConfig
+from door_mjx.tasks import LEVER
 from door_mjx.worlds import eval_world_index
 from hnppo_jax.networks import actor_apply
 
@@ -24,37 +25,62 @@ def gaussian_mean_policy(actor_params, obs: jax.Array) -> jax.Array:
     return actor_apply(actor_params, obs)[0]
 
 
+def gaussian_sample_policy(actor_params, obs: jax.Array, key: jax.Array) -> jax.Array:
+    """A draw from our actors' Gaussian (what the policy does while it trains)."""
+    mean, log_std = actor_apply(actor_params, obs)
+    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+
+
 def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
-                  env: DoorEnv | None = None, policy: Callable = gaussian_mean_policy) -> Callable:
-    """Build ``evaluate(actor_params, task_id) -> {"success", "door_angle", "distance", "nonfinite_resets"}``.
+                  env: DoorEnv | None = None, policy: Callable = gaussian_mean_policy,
+                  stochastic: bool = False) -> Callable:
+    """Build ``evaluate(actor_params, task_id) -> metrics`` (a dict of scalars, below).
 
     ``policy(actor_params, obs [n, obs_dim]) -> action [n, action_dim]`` acts (default: our Gaussian's mean;
-    any other policy, e.g. brax's, is scored on the same worlds the same way).
+    any other policy, e.g. brax's, is scored on the same worlds the same way). ``stochastic=True`` acts with
+    :func:`gaussian_sample_policy` instead, its noise drawn from keys fixed by ``eval_seed``.
 
     ``success``: fraction of worlds whose door reached the success angle; ``door_angle``: mean over worlds
     of the largest |door angle| reached; ``distance``: mean final hook-to-knob distance (continuous
-    companions of the success rate);
+    companions of the success rate); ``lever_angle``: mean over the worlds of the largest |lever angle|
+    reached (0 on pull doors, which have no lever); ``latch_cleared``: fraction of lever worlds whose lever
+    turned past ``physics.latch_clear_angle`` at some step (the door is free only then; on pull doors 0).
+    Together they say where a lever door fails: the hook never reaches the lever (``distance``), reaches it
+    but never turns it (``latch_cleared``), or turns it but does not swing the door (``door_angle``).
     ``nonfinite_resets``: diverged-physics resets during the evaluation.
     """
     if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
         raise ValueError(f"n_worlds must be a positive int, got {n_worlds!r}")
     env = DoorEnv(env_config) if env is None else env
     length = env_config.episode_length
+    clear = env_config.physics.latch_clear_angle
 
     def evaluate(actor_params, task_id):
         idx = jnp.arange(n_worlds)
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(eval_seed), i))(idx)
         state = jax.vmap(env.reset, in_axes=(0, None, 0))(keys, task_id, eval_world_index(idx))
+        # The action noise has its own stream, so that the reset noise is the deterministic evaluation's.
+        noise_key = jax.random.fold_in(jax.random.PRNGKey(eval_seed), 0xFFFFFFFF)  # no world index is this large
 
-        def step(c, _):
-            s, max_angle, resets = c
-            s = jax.vmap(env.step)(s, policy(actor_params, s.obs))
+        def step(c, t):
+            s, max_angle, max_lever, resets = c
+            if stochastic:
+                action = gaussian_sample_policy(actor_params, s.obs, jax.random.fold_in(noise_key, t))
+            else:
+                action = policy(actor_params, s.obs)
+            s = jax.vmap(env.step)(s, action)
             max_angle = jnp.maximum(max_angle, jnp.abs(s.metrics["door_angle"]))
-            return (s, max_angle, resets + s.metrics["nonfinite_resets"]), None
+            max_lever = jnp.maximum(max_lever, jnp.abs(s.metrics["lever_angle"]))
+            return (s, max_angle, max_lever, resets + s.metrics["nonfinite_resets"]), None
 
         zeros = jnp.zeros((n_worlds,), jnp.float32)
-        (state, max_angle, resets), _ = jax.lax.scan(step, (state, zeros, zeros), None, length=length)
+        (state, max_angle, max_lever, resets), _ = jax.lax.scan(
+            step, (state, zeros, zeros, zeros), jnp.arange(length))
+        is_lever = state.world.handle == LEVER
+        max_lever = jnp.where(is_lever, max_lever, 0.0)
         return {"success": jnp.mean(state.success), "door_angle": jnp.mean(max_angle),
-                "distance": jnp.mean(state.metrics["distance"]), "nonfinite_resets": jnp.sum(resets)}
+                "distance": jnp.mean(state.metrics["distance"]), "lever_angle": jnp.mean(max_lever),
+                "latch_cleared": jnp.mean((is_lever & (max_lever > clear)).astype(jnp.float32)),
+                "nonfinite_resets": jnp.sum(resets)}
 
     return evaluate

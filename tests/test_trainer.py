@@ -389,3 +389,74 @@ def test_adam_flavor_only_for_hnppo_methods(capsys):
     with pytest.raises(SystemExit):
         _config("--method", "hnppo", "--adam-flavor", "sgd")
     assert "invalid choice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ("ppo", "ppo-finetune", "hnppo"))
+def test_evaluate_cli_reproduces_the_study_row(runs, method, capsys):
+    from experiments import evaluate
+
+    _, outs = runs
+    r = _load(outs[method])
+    got = evaluate.main([str(outs[method])])
+    assert got["after_task"] == 1
+    for q, t in enumerate((0, 1)):
+        row = got["tasks"][str(t)]
+        assert row["success"] == pytest.approx(np.asarray(r["accuracy_matrix"])[:, 1, q].tolist())
+        assert row["distance"] == pytest.approx(np.asarray(r["distance_matrix"])[:, 1, q].tolist(), rel=1e-5)
+        assert row["lever_angle"] == [0.0, 0.0] and row["latch_cleared"] == [0.0, 0.0]  # pull doors
+    assert "pull-left-pull" in capsys.readouterr().out
+    first = evaluate.main([str(outs[method]), "--after-task", "0", "--tasks", "0"])
+    assert first["tasks"]["0"]["distance"] == pytest.approx(
+        np.asarray(r["distance_matrix"])[:, 0, 0].tolist(), rel=1e-5)
+
+
+def test_evaluate_cli_other_worlds_and_noise(runs, tmp_path):
+    from experiments import evaluate
+
+    _, outs = runs
+    base = evaluate.main([str(outs["hnppo"]), "--tasks", "1"])["tasks"]["1"]["distance"]
+    other = evaluate.main([str(outs["hnppo"]), "--tasks", "1", "--world-seed", "7"])["tasks"]["1"]["distance"]
+    noisy = evaluate.main([str(outs["hnppo"]), "--tasks", "1", "--stochastic", "--out", str(tmp_path / "e.json")])
+    assert other != base and noisy["tasks"]["1"]["distance"] != base
+    assert json.loads((tmp_path / "e.json").read_text()) == noisy
+    again = evaluate.main([str(outs["hnppo"]), "--tasks", "1", "--stochastic"])
+    assert again["tasks"] == noisy["tasks"]  # the noise is seeded
+
+
+def test_evaluate_cli_refusals(runs, tmp_path, capsys):
+    import shutil
+
+    from experiments import evaluate
+
+    _, outs = runs
+    src = outs["ppo"]
+
+    def refused(argv, message):
+        with pytest.raises(SystemExit) as exc:
+            evaluate.main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+
+    refused([str(tmp_path / "nowhere")], "study.json not found")
+    refused([str(src), "--after-task", "5"], "the study has 2 task positions")
+    refused([str(src), "--tasks", "3"], "not trained by task position 1")
+    refused([str(src), "--after-task", "0", "--tasks", "1"], "not trained by task position 0")
+    refused([str(src), "--worlds", "0"], "--worlds must be positive")
+    refused([str(src), "--tasks", "a"], "comma-separated task ids")
+    foreign = tmp_path / "foreign"
+    shutil.copytree(src, foreign)
+    study = json.loads((foreign / "study.json").read_text())
+    study["config"]["hnppo"]["a_field_from_the_future"] = 1
+    (foreign / "study.json").write_text(json.dumps(study))
+    refused([str(foreign)], "not a study this version can read")
+    damaged = tmp_path / "damaged"
+    shutil.copytree(src, damaged)
+    for f in (damaged / "checkpoints" / "after_task_1").rglob("*"):
+        if f.is_file() and f.stat().st_size > 8:
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    refused([str(damaged)], "could not be loaded")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    shutil.copyfile(src / "study.json", empty / "study.json")
+    refused([str(empty)], "has no finished task")

@@ -1,0 +1,179 @@
+"""Score a trained study's policies again: on its evaluation worlds, more of them, or worlds it never saw.
+
+    python -m experiments.evaluate RUN_DIR [--after-task K] [--tasks 0,1] [--worlds N] [--world-seed S]
+                                           [--eval-seed E] [--stochastic] [--out FILE]
+
+Loads ``RUN_DIR/checkpoints/after_task_<K>`` (default: the last finished task) and scores, for every seed of
+the study, the policy that the study's accuracy matrix uses for each trained task (HN-PPO: the network the
+hypernetwork generates for the task's embedding; plain PPO: the latest network, or with ``--per-task-eval
+own`` (the study's or this command's flag) each task's own; ppo-finetune: the current network). ``--worlds`` sets how many held-out worlds (default: the study's own count),
+``--world-seed`` draws the whole world pool from another seed (doors and handles the agent never trained
+on; default: the study's pool), ``--eval-seed`` the reset noise, ``--stochastic`` acts with draws from the
+Gaussian instead of its mean. Prints a table (mean over seeds, and per seed) and one JSON line; ``--out``
+also writes the JSON. Besides success it reports the diagnostics of ``hnppo_jax.evaluate.make_evaluate``
+(door angle, final distance, lever angle, latch cleared), which say where a lever door fails.
+
+With the study's own settings the success column equals the study's accuracy matrix row K.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+METRICS = ("success", "door_angle", "distance", "lever_angle", "latch_cleared")
+
+
+def _positive(name):
+    def parse(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be positive, got {v}")
+        return v
+    return parse
+
+
+def _nonneg(name):
+    def parse(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {v}")
+        return v
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--after-task", type=_nonneg("--after-task"), default=None,
+                   help="task position K of the checkpoint (default: the last finished)")
+    p.add_argument("--tasks", default=None, help="task ids to score, among those trained by K (default: all)")
+    p.add_argument("--worlds", type=_positive("--worlds"), default=None, help="evaluation worlds per task")
+    p.add_argument("--world-seed", type=_nonneg("--world-seed"), default=None,
+                   help="seed of the world pool (default: the study's)")
+    p.add_argument("--eval-seed", type=_nonneg("--eval-seed"), default=None,
+                   help="seed of the reset noise (default: the study's)")
+    p.add_argument("--per-task-eval", choices=("own", "current"), default=None,
+                   help="plain PPO / hnppo-fresh: score each task with its own network, or the latest "
+                        "(default: the study's choice)")
+    p.add_argument("--stochastic", action="store_true", help="act with Gaussian draws, not the mean")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    return p
+
+
+def load_study(run_dir: Path, after_task, parser):
+    """``(study record, TrainConfig, checkpoint path, task position K)``, or a parser error."""
+    from experiments import run_cl
+
+    study_path = run_dir / "study.json"
+    if not study_path.is_file():
+        parser.error(f"{study_path} not found: RUN_DIR must be a folder that run_cl wrote")
+    try:
+        study = json.loads(study_path.read_text())
+        config = run_cl.config_from_study(study)
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        parser.error(f"{study_path} is not a study this version can read ({type(exc).__name__}: {exc})")
+    if after_task is None:
+        ck = run_cl._last_checkpoint(run_dir)
+        if ck is None:
+            parser.error(f"{run_dir} has no finished task (no checkpoints/after_task_<i> with its progress file)")
+        after_task = int(ck.name.rsplit("_", 1)[1])
+    else:
+        if after_task >= len(study["tasks"]):
+            parser.error(f"--after-task {after_task}: the study has {len(study['tasks'])} task positions")
+        ck = run_dir / "checkpoints" / f"after_task_{after_task}"
+        if not (ck.is_dir() and run_cl._progress_path(ck).is_file()):
+            parser.error(f"{ck} is not a finished checkpoint")
+    return study, config, ck, after_task
+
+
+def main(argv=None) -> dict:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    study, config, ck, k = load_study(args.run_dir, args.after_task, parser)
+    trained = study["tasks"][: k + 1]
+    if args.tasks is None:
+        tasks = list(trained)
+    else:
+        try:
+            tasks = [int(t) for t in args.tasks.split(",") if t.strip()]
+        except ValueError:
+            parser.error(f"--tasks must be comma-separated task ids, got {args.tasks!r}")
+        if not tasks:
+            parser.error("--tasks is empty")
+        missing = [t for t in tasks if t not in trained]
+        if missing:
+            parser.error(f"--tasks {missing} not trained by task position {k} (trained: {trained})")
+    env = config.env if args.world_seed is None else dataclasses.replace(config.env, world_seed=args.world_seed)
+    n_worlds = args.worlds or config.eval_worlds
+    eval_seed = config.eval_seed if args.eval_seed is None else args.eval_seed
+    if args.out is not None and args.out.exists() and args.out.is_dir():
+        parser.error(f"--out {args.out} is a directory; give a file name")
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from experiments import run_cl
+    from hnppo_jax import train
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
+    progs = run_cl.agent_programs(config)
+    agents = progs["init"](seeds_arr)
+    try:
+        agents, actors, progress = run_cl._load_checkpoint(ck, agents, progs["actor"](agents, 0))
+    except Exception as exc:  # orbax / msgpack / json raise many types for a damaged or foreign file
+        parser.error(f"{ck} could not be loaded ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
+                     "it is damaged or was written by another version")
+    # The study's own (cached) program when nothing but the worlds changed.
+    evaluate = (run_cl.eval_program(env, n_worlds, eval_seed, True) if args.stochastic
+                else run_cl.eval_program(env, n_worlds, eval_seed))
+    fresh = config.method in train.FRESH_PER_TASK
+    rows = {}
+    for t in tasks:
+        q = trained.index(t)
+        if config.is_hn and not fresh:
+            actor = progs["actor"](agents, train.agent_slot(config, q))
+        elif fresh:  # the study's choice: each task's own network, or the latest one on every task
+            actor = actors[q] if (args.per_task_eval or study.get("per_task_eval")) == "own" else actors[k]
+        else:
+            actor = progs["actor"](agents, 0)
+        ev = jax.device_get(evaluate(actor, t))
+        rows[str(t)] = {m: np.asarray(ev[m], np.float64).tolist() for m in METRICS}
+    result = {"run_dir": str(args.run_dir), "method": study["method"], "after_task": k, "seeds": study["seeds"],
+              "per_task_eval": args.per_task_eval or study.get("per_task_eval"),
+              "worlds": n_worlds, "world_seed": env.world_seed, "eval_seed": eval_seed,
+              "stochastic": args.stochastic, "tasks": rows,
+              "study_row": [[float(x) for x in [row[trained.index(t)] for t in tasks]]
+                            for row in progress["rows"][k]]}
+    from door_mjx.tasks import TASKS
+
+    print(f"{study['method']} after task position {k} ({args.run_dir}), {n_worlds} worlds, world seed "
+          f"{env.world_seed}, {'stochastic' if args.stochastic else 'deterministic'}; mean over seeds "
+          f"{study['seeds']} [per seed]")
+    print(f"{'task':<22}" + "".join(f"{m:>15}" for m in METRICS))
+    for t in tasks:
+        r = rows[str(t)]
+        print(f"{str(t) + ' ' + TASKS[t].name:<22}" + "".join(f"{np.mean(r[m]):>15.3f}" for m in METRICS))
+        print(f"{'':<22}" + "".join(f"{'[' + ' '.join(f'{x:.2f}' for x in r[m]) + ']':>15}" for m in METRICS))
+    line = json.dumps(result)
+    print(line)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_name(args.out.name + ".tmp")
+        tmp.write_text(line + "\n")
+        tmp.replace(args.out)
+    return result
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
