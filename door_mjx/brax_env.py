@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs import base as brax_base
+
+from door_mjx.mjx_import import import_mjx
+
+import_mjx()  # before brax imports it loudly
+from brax.envs import base as brax_base  # noqa: E402
 
 from door_mjx import tasks as tasks_lib
 from door_mjx.env import DoorEnv, EnvConfig

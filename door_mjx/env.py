@@ -18,9 +18,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
-from door_mjx import cpu_backend, kinematics
+from door_mjx.mjx_import import import_mjx
+
+mjx = import_mjx()  # quietly: see door_mjx.mjx_import
+
+from door_mjx import cpu_backend, kinematics  # noqa: E402
 from door_mjx import scene as scene_lib
 from door_mjx import tasks as tasks_lib
 from door_mjx import worlds as worlds_lib

@@ -311,6 +311,6 @@ def apply_world_mujoco(m: mujoco.MjModel, world: WorldParams, ids: SceneIds, phy
 
 def contact_slots(mx) -> int:
     """Contact slots MJX allocates for this model (every explicit pair, every step)."""
-    import mujoco.mjx as mjx
+    from door_mjx.mjx_import import import_mjx
 
-    return int(mjx.make_data(mx)._impl.ncon)
+    return int(import_mjx().make_data(mx)._impl.ncon)

@@ -278,3 +278,19 @@ def test_backend_parity_scripted_contact_rich(scripted_runs, cpu_env):
         np.testing.assert_array_equal(np.asarray(state_c.success), np.asarray(state_m.success))
         a_c, a_m = np.asarray(trace_c["door_angle"]), np.asarray(trace_m["door_angle"])
         assert np.median(np.abs(a_c - a_m)) < 0.02, np.median(np.abs(a_c - a_m))
+
+
+def test_mjx_import_drops_only_the_missing_warp_notices():
+    import subprocess
+    import sys
+
+    from door_mjx.mjx_import import passed_on
+
+    printed = ("Failed to import warp: No module named 'warp'\n"
+               "Failed to import mujoco_warp: No module named 'warp'\n"
+               "Failed to import warp: CUDA driver too old\n"
+               "some real warning\n")
+    assert passed_on(printed) == ["Failed to import warp: CUDA driver too old", "some real warning"]
+    out = subprocess.run([sys.executable, "-c", "import door_mjx.env, door_mjx.brax_env; print('ok')"],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout == "ok\n" and "Failed to import" not in out.stderr
