@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--ent-coef", float), ("--vf-coef", float), ("--adam-eps", float), ("--gamma", float),
                       ("--gae-lambda", float), ("--reward-clip", float), ("--embedding-dim", int),
                       ("--critic-lr", float), ("--head-lr", float), ("--head-bias-lr", float),
-                      ("--hidden-lr", float), ("--embedding-lr", float),
+                      ("--hidden-lr", float), ("--embedding-lr", float), ("--mean-bound-coef", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
     g.add_argument("--hnet-init", choices=("torch", "bias", "hyperfan"), default=None,
@@ -193,7 +193,8 @@ def build_config(args, parser):
         hn_loss = dataclasses.replace(
             hn_default.loss, clip_eps=pick(args.clip, hn_default.loss.clip_eps),
             ent_coef=pick(args.ent_coef, hn_default.loss.ent_coef), vf_coef=pick(args.vf_coef, hn_default.loss.vf_coef),
-            value_loss=pick(args.value_loss, hn_default.loss.value_loss))
+            value_loss=pick(args.value_loss, hn_default.loss.value_loss),
+            mean_bound_coef=pick(args.mean_bound_coef, hn_default.loss.mean_bound_coef))
         hn = dataclasses.replace(
             hn_default, lr=pick(args.lr, hn_default.lr), beta=pick(beta, hn_default.beta),
             max_grad_norm=pick(args.max_grad_norm, hn_default.max_grad_norm),
@@ -210,7 +211,8 @@ def build_config(args, parser):
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
             ent_coef=pick(args.ent_coef, ppo_default.loss.ent_coef),
             vf_coef=pick(args.vf_coef, ppo_default.loss.vf_coef),
-            value_loss=pick(args.value_loss, ppo_default.loss.value_loss))
+            value_loss=pick(args.value_loss, ppo_default.loss.value_loss),
+            mean_bound_coef=pick(args.mean_bound_coef, ppo_default.loss.mean_bound_coef))
         ppo = dataclasses.replace(
             ppo_default, lr=pick(args.lr, ppo_default.lr),
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
@@ -240,13 +242,23 @@ def config_record(config, args) -> dict:
 
 
 def study_identity(record: dict) -> dict:
-    """The part of a study record that decides its numbers: a plain-PPO method never reads the ``hnppo``
-    section, so a change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
+    """The part of a study record that decides its numbers.
+
+    The config is rebuilt through the current dataclasses, so a field added after the study was recorded
+    takes its default (the rule for new fields: their default is the old behaviour, e.g.
+    ``PPOLossConfig.mean_bound_coef = 0``). A plain-PPO method never reads the ``hnppo`` section, so a
+    change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
     from hnppo_jax.train import HN_METHODS
 
-    if record.get("method") in HN_METHODS or not isinstance(record.get("config"), dict):
+    if not isinstance(record.get("config"), dict):
         return record
-    return {**record, "config": {k: v for k, v in record["config"].items() if k != "hnppo"}}
+    try:
+        config = json.loads(json.dumps(dataclasses.asdict(config_from_study(record))))
+    except (TypeError, ValueError, KeyError):  # not a config this version can build: compare as written
+        config = record["config"]
+    if record.get("method") not in HN_METHODS:
+        config = {k: v for k, v in config.items() if k != "hnppo"}
+    return {**record, "config": config}
 
 
 def config_from_study(study: dict):

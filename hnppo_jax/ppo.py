@@ -27,6 +27,12 @@ class PPOLossConfig:
     ``value_clip=None`` uses ``clip_eps`` (the reference clips the value by the same parameter).
     ``normalize_advantages``: normalize the advantages inside the loss (per minibatch). The reference
     normalizes over the whole rollout instead (do that with :func:`normalize_advantages` before batching).
+    ``mean_bound_coef``: adds ``mean_bound_coef * mean(relu(|mu| - 1)^2)``, a penalty on the Gaussian mean
+    ``mu`` outside the env's action box [-1, 1] (0: off, the exact loss above). Why: the env clips actions
+    to the box, so once ``mu`` drifts past it most draws are clipped to the same bound, the env sees no
+    variation on that axis and the policy gradient loses the signal that would bring it back (measured on
+    the lever doors: failing policies push at a mean of -0.9..-1.6 on the x slide, where pulling opens the
+    door; see docs/RESULTS.md).
     """
 
     clip_eps: float = 0.2
@@ -35,6 +41,7 @@ class PPOLossConfig:
     value_loss: str = "max"
     value_clip: float | None = None
     normalize_advantages: bool = False
+    mean_bound_coef: float = 0.0
 
     def __post_init__(self):
         if not self.clip_eps > 0:
@@ -45,6 +52,8 @@ class PPOLossConfig:
             raise ValueError(f"PPOLossConfig.ent_coef must be >= 0, got {self.ent_coef}")
         if self.value_loss not in VALUE_LOSS_FORMS:
             raise ValueError(f"PPOLossConfig.value_loss must be one of {VALUE_LOSS_FORMS}, got {self.value_loss!r}")
+        if not self.mean_bound_coef >= 0:  # also refuses NaN
+            raise ValueError(f"PPOLossConfig.mean_bound_coef must be >= 0, got {self.mean_bound_coef}")
         if self.value_clip is not None and not self.value_clip > 0:
             raise ValueError(f"PPOLossConfig.value_clip must be > 0 or None, got {self.value_clip}")
 
@@ -143,11 +152,18 @@ def ppo_loss(actor_params: Any, critic_params: Any, batch: PPOBatch,
     value_fn = value_loss_max if config.value_loss == "max" else value_loss_clipped_mse
     value_loss = value_fn(values, batch.old_values, batch.returns, config.effective_value_clip)
     total = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
+    if config.mean_bound_coef > 0:  # a Python branch: with 0 the loss is bit-for-bit the plain one
+        total = total + config.mean_bound_coef * mean_bound_penalty(mean)
     approx_kl = jnp.mean(batch.old_log_probs - log_probs)
     clip_frac = jnp.mean((jnp.abs(jnp.exp(log_probs - batch.old_log_probs) - 1.0) > config.clip_eps)
                          .astype(jnp.float32))
     return total, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
                    "approx_kl": approx_kl, "clip_frac": clip_frac}
+
+
+def mean_bound_penalty(mean: jax.Array, bound: float = 1.0) -> jax.Array:
+    """``mean(relu(|mean| - bound)^2)``: zero inside the action box, quadratic outside."""
+    return jnp.mean(jnp.square(jax.nn.relu(jnp.abs(mean) - bound)))
 
 
 def make_ppo_loss(config: PPOLossConfig) -> Callable:

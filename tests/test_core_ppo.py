@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hnppo_jax.networks import NetworkSpec, init_actor, init_critic
+from hnppo_jax.networks import NetworkSpec, actor_apply, init_actor, init_critic
 from hnppo_jax.ppo import (PPOBatch, PPOLossConfig, RewardNormalizerState, RunningMeanStd, compute_gae, normalize_advantages, obs_normalizer_init,
                            obs_normalizer_update, ppo_loss, reward_normalizer_init, reward_normalizer_update,
                            value_loss_clipped_mse, value_loss_max)
@@ -127,6 +127,33 @@ def test_ppo_loss_against_numpy(tiny_batch, form):
     np.testing.assert_allclose(aux["value_loss"], vl, rtol=1e-4)
     np.testing.assert_allclose(aux["entropy"], ent, rtol=1e-5)
     np.testing.assert_allclose(loss, pg + 0.5 * vl - 0.01 * ent, rtol=1e-4)
+
+
+def test_mean_bound_penalty_against_numpy(tiny_batch):
+    """The penalty is mean(relu(|mu| - 1)^2) on top of the plain loss, zero inside the box; its gradient on
+    a mean outside the box points back into it; coef 0 gives the plain loss bit for bit."""
+    from hnppo_jax.ppo import mean_bound_penalty
+
+    actor, critic, batch = tiny_batch
+    big = dict(actor, mean={k: 3.0 * v for k, v in actor["mean"].items()})  # push some means past +-1
+    mu = np.asarray(actor_apply(big, batch.obs)[0])
+    assert np.any(np.abs(mu) > 1) and np.any(np.abs(mu) < 1)
+    want = np.mean(np.maximum(np.abs(mu) - 1, 0) ** 2)
+    np.testing.assert_allclose(mean_bound_penalty(jnp.asarray(mu)), want, rtol=1e-5)
+    assert float(mean_bound_penalty(jnp.clip(jnp.asarray(mu), -0.99, 0.99))) == 0.0
+    plain = PPOLossConfig(ent_coef=0.01)
+    bounded = PPOLossConfig(ent_coef=0.01, mean_bound_coef=2.0)
+    off = PPOLossConfig(ent_coef=0.01, mean_bound_coef=0.0)
+    l_plain = ppo_loss(big, critic, batch, plain)[0]
+    np.testing.assert_allclose(ppo_loss(big, critic, batch, bounded)[0], l_plain + 2.0 * want, rtol=1e-5)
+    assert float(ppo_loss(big, critic, batch, off)[0]) == float(l_plain)
+    g = jax.grad(mean_bound_penalty)(jnp.asarray(mu))
+    out = np.abs(mu) > 1
+    assert np.all(np.sign(np.asarray(g))[out] == np.sign(mu)[out]) and np.all(np.asarray(g)[~out] == 0)
+    with pytest.raises(ValueError, match="mean_bound_coef"):
+        PPOLossConfig(mean_bound_coef=-1.0)
+    with pytest.raises(ValueError, match="mean_bound_coef"):
+        PPOLossConfig(mean_bound_coef=float("nan"))
 
 
 def test_loss_config_validation():

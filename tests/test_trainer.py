@@ -380,6 +380,11 @@ def test_adam_flavor_only_for_hnppo_methods(capsys):
     assert "apply to the hnppo methods" in capsys.readouterr().err
     assert _config("--method", "hnppo", "--task-start", "previous").hnppo.task_start == "previous"
     assert _config("--method", "hnppo", "--value-loss", "clipped_mse").hnppo.loss.value_loss == "clipped_mse"
+    assert _config("--method", "hnppo", "--mean-bound-coef", "0.5").hnppo.loss.mean_bound_coef == 0.5
+    assert _config("--method", "ppo", "--mean-bound-coef", "0.5").ppo.loss.mean_bound_coef == 0.5
+    with pytest.raises(SystemExit):
+        _config("--method", "ppo", "--mean-bound-coef", "-1")
+    assert "mean_bound_coef must be >= 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _config("--method", "hnppo", "--value-loss", "huber")
     assert "invalid choice" in capsys.readouterr().err
