@@ -1,6 +1,7 @@
 """Train a study's next task from one of its checkpoints with a chosen HN-PPO task start, and print the curve.
 
-    python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4] [--out F]
+    python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4]
+                                           [--mean-bound-coef C] [--out F]
 
 Loads ``RUN_DIR/checkpoints/after_task_<K>`` (every seed of the study), starts the task at position K + 1
 with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network,
@@ -23,8 +24,12 @@ def main(argv=None):
     p.add_argument("--after-task", type=int, required=True, help="the checkpoint's task position K")
     p.add_argument("--task-start", choices=("drawn", "previous"), required=True)
     p.add_argument("--chunks", type=int, default=4)
+    p.add_argument("--mean-bound-coef", type=float, default=None,
+                   help="replace the study's PPOLossConfig.mean_bound_coef for the probed task")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
+    if args.mean_bound_coef is not None and not args.mean_bound_coef >= 0:
+        p.error(f"--mean-bound-coef must be >= 0, got {args.mean_bound_coef}")
     study_path = args.run_dir / "study.json"
     if not study_path.is_file():
         p.error(f"{study_path} not found")
@@ -50,7 +55,13 @@ def main(argv=None):
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     # The study's own config, rebuilt from its recorded fields, with the task start replaced.
     config = run_cl.config_from_study(study)
-    config = dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, task_start=args.task_start))
+    hn = dataclasses.replace(config.hnppo, task_start=args.task_start)
+    if args.mean_bound_coef is not None:
+        try:
+            hn = dataclasses.replace(hn, loss=dataclasses.replace(hn.loss, mean_bound_coef=args.mean_bound_coef))
+        except ValueError as exc:
+            p.error(str(exc))
+    config = dataclasses.replace(config, hnppo=hn)
     seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
     progs = run_cl.agent_programs(config)
     chunk = run_cl.chunk_program(config.program_key())
@@ -77,6 +88,7 @@ def main(argv=None):
         held[str(tasks[q])] = np.asarray(ev["success"]).tolist()
     print(f"earlier tasks after the probe: {json.dumps(held)}")
     out = {"run_dir": str(args.run_dir), "after_task": args.after_task, "task": task, "task_start": args.task_start,
+           "mean_bound_coef": config.hnppo.loss.mean_bound_coef,
            "seeds": study["seeds"], "start_success": np.asarray(start_eval).tolist(), "curve": curve,
            "earlier_tasks_success": held}
     if args.out is not None:

@@ -341,6 +341,10 @@ def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
     with pytest.raises(SystemExit):
         probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous"])
     assert "study.json not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous",
+                               "--mean-bound-coef", "-0.5"])
+    assert "--mean-bound-coef must be >= 0" in capsys.readouterr().err
     (tmp_path / "study.json").write_text(json.dumps({"method": "hnppo", "tasks": [0, 1], "config": {}}))
     with pytest.raises(SystemExit):
         probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous"])
