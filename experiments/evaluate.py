@@ -96,6 +96,35 @@ def load_study(run_dir: Path, after_task, parser):
     return study, config, ck, after_task
 
 
+def study_actor(config, study, progs, agents, actors, k, task, per_task_eval=None):
+    """The seeds' actor params that score ``task`` after task position ``k`` (as the study's R row k)."""
+    from hnppo_jax import train
+
+    q = study["tasks"].index(task)
+    fresh = config.method in train.FRESH_PER_TASK
+    if config.is_hn and not fresh:
+        return progs["actor"](agents, train.agent_slot(config, q))
+    if fresh:  # the study's choice: each task's own network, or the latest one on every task
+        return actors[q] if (per_task_eval or study.get("per_task_eval")) == "own" else actors[k]
+    return progs["actor"](agents, 0)
+
+
+def load_agents(config, study, ck, parser):
+    """``(progs, agents, actors, progress)`` of a finished checkpoint, or a parser error."""
+    import jax.numpy as jnp
+
+    from experiments import run_cl
+
+    progs = run_cl.agent_programs(config)
+    agents = progs["init"](jnp.asarray(study["seeds"], jnp.uint32))
+    try:
+        agents, actors, progress = run_cl._load_checkpoint(ck, agents, progs["actor"](agents, 0))
+    except Exception as exc:  # orbax / msgpack / json raise many types for a damaged or foreign file
+        parser.error(f"{ck} could not be loaded ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
+                     "it is damaged or was written by another version")
+    return progs, agents, actors, progress
+
+
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -120,33 +149,18 @@ def main(argv=None) -> dict:
         parser.error(f"--out {args.out} is a directory; give a file name")
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from experiments import run_cl
-    from hnppo_jax import train
+
     jax.config.update("jax_cpu_enable_async_dispatch", False)
-    seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
-    progs = run_cl.agent_programs(config)
-    agents = progs["init"](seeds_arr)
-    try:
-        agents, actors, progress = run_cl._load_checkpoint(ck, agents, progs["actor"](agents, 0))
-    except Exception as exc:  # orbax / msgpack / json raise many types for a damaged or foreign file
-        parser.error(f"{ck} could not be loaded ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
-                     "it is damaged or was written by another version")
+    progs, agents, actors, progress = load_agents(config, study, ck, parser)
     # The study's own (cached) program when nothing but the worlds changed.
     evaluate = (run_cl.eval_program(env, n_worlds, eval_seed, True) if args.stochastic
                 else run_cl.eval_program(env, n_worlds, eval_seed))
-    fresh = config.method in train.FRESH_PER_TASK
     rows = {}
     for t in tasks:
-        q = trained.index(t)
-        if config.is_hn and not fresh:
-            actor = progs["actor"](agents, train.agent_slot(config, q))
-        elif fresh:  # the study's choice: each task's own network, or the latest one on every task
-            actor = actors[q] if (args.per_task_eval or study.get("per_task_eval")) == "own" else actors[k]
-        else:
-            actor = progs["actor"](agents, 0)
+        actor = study_actor(config, study, progs, agents, actors, k, t, args.per_task_eval)
         ev = jax.device_get(evaluate(actor, t))
         rows[str(t)] = {m: np.asarray(ev[m], np.float64).tolist() for m in METRICS}
     result = {"run_dir": str(args.run_dir), "method": study["method"], "after_task": k, "seeds": study["seeds"],

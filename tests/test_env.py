@@ -294,3 +294,22 @@ def test_mjx_import_drops_only_the_missing_warp_notices():
     out = subprocess.run([sys.executable, "-c", "import door_mjx.env, door_mjx.brax_env; print('ok')"],
                          capture_output=True, text=True, check=True)
     assert out.stdout == "ok\n" and "Failed to import" not in out.stderr
+
+
+def test_render_frames_show_the_door_move():
+    """Frames are images of the scene (not blank) and change when only the door angle changes."""
+    from experiments.render import render_frames
+
+    env = DoorEnv(EnvConfig())
+    state = env.reset(jax.random.PRNGKey(0), 0, worlds.eval_world_index(jnp.asarray(0)))
+    world = jax.device_get(state.world)
+    q0 = np.asarray(state.data.qpos, np.float64)
+    q1 = q0.copy()
+    q1[env.ids.door_qpos] = 1.2
+    frames = render_frames(env.config.physics, world, np.stack([q0, q0, q1]), 96, 72, captions=["", "closed", ""])
+    assert frames.shape == (3, 72, 96, 3) and frames.dtype == np.uint8
+    assert all(f.std() > 10 for f in frames)
+    caption = np.abs(frames[1].astype(int) - frames[0]).mean()
+    door = np.abs(frames[2].astype(int) - frames[0]).mean()
+    assert 0 < caption < door and door > 5
+    assert np.abs(frames[1, 20:].astype(int) - frames[0, 20:]).max() == 0  # the caption only touches the top

@@ -469,3 +469,36 @@ def test_evaluate_cli_refusals(runs, tmp_path, capsys):
     empty.mkdir()
     shutil.copyfile(src / "study.json", empty / "study.json")
     refused([str(empty)], "has no finished task")
+
+
+def test_render_cli_writes_gif_and_mp4(runs, tmp_path, capsys):
+    from PIL import Image
+
+    from experiments import render
+
+    _, outs = runs
+    small = ["--steps", "3", "--width", "64", "--height", "48"]
+    info = render.main([str(outs["hnppo"]), "--task", "1", "--seed", "2", *small, "--out", str(tmp_path / "d.gif")])
+    assert info["frames"] == 4 and info["seed"] == 2 and info["after_task"] == 1
+    with Image.open(tmp_path / "d.gif") as im:
+        assert im.format == "GIF" and im.n_frames == 4 and im.size == (64, 48)
+    render.main([str(outs["ppo"]), "--task", "0", *small, "--out", str(tmp_path / "d.mp4")])
+    import imageio.v2 as imageio
+
+    with imageio.get_reader(tmp_path / "d.mp4", format="FFMPEG") as reader:
+        frames = [f for f in reader]  # not list(reader): its length hint is inf for ffmpeg
+    assert len(frames) == 4 and frames[0].shape == (48, 64, 3)
+    assert not list(tmp_path.glob("*.tmp*"))
+
+    def refused(argv, message):
+        with pytest.raises(SystemExit) as exc:
+            render.main([str(outs["hnppo"]), *argv])
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err
+
+    refused(["--task", "1", "--out", str(tmp_path / "d.avi")], "must end in .gif or .mp4")
+    refused(["--task", "4", "--out", str(tmp_path / "x.gif")], "not trained by task position 1")
+    refused(["--task", "1", "--seed", "9", "--out", str(tmp_path / "x.gif")], "not one of the study's seeds")
+    refused(["--task", "1", "--world", "100000", "--out", str(tmp_path / "x.gif")], "--world must be <")
+    refused(["--task", "1", "--out", str(tmp_path)], "is a directory")
+    assert not (tmp_path / "x.gif").exists()
