@@ -61,6 +61,7 @@ import sys
 import time
 
 from experiments import run_cl
+from hnppo_jax import study as study_lib
 from experiments.presets import PRESETS
 
 NUM_TASKS = 6
@@ -252,10 +253,10 @@ class _Study:
 
     def __init__(self, config):
         self.config = config
-        self.progs = run_cl.agent_programs.__wrapped__(config)
-        self.chunk = run_cl.chunk_program.__wrapped__(config.program_key())
-        self.reset_envs = run_cl.reset_program.__wrapped__(config.env, config.num_envs)
-        self.evaluate = run_cl.eval_program.__wrapped__(config.env, config.eval_worlds, config.eval_seed)
+        self.progs = study_lib.agent_programs.__wrapped__(config)
+        self.chunk = study_lib.chunk_program.__wrapped__(config.program_key())
+        self.reset_envs = study_lib.reset_program.__wrapped__(config.env, config.num_envs)
+        self.evaluate = study_lib.eval_program.__wrapped__(config.env, config.eval_worlds, config.eval_seed)
 
     def init(self, seeds):
         import jax.numpy as jnp
@@ -264,7 +265,7 @@ class _Study:
         return seeds_arr, self.progs["init"](seeds_arr)
 
     def begin(self, seeds_arr, agents, pos, task):
-        carry, slot = run_cl.begin_task(self.config, self.progs, self.reset_envs, seeds_arr, agents, pos, task)
+        carry, slot = study_lib.begin_task(self.config, self.progs, self.reset_envs, seeds_arr, agents, pos, task)
         return _block(carry), slot
 
     def iteration(self, carry, slot, task):
@@ -355,7 +356,7 @@ def phase_study(config, repeats, log):
 def phase_split(config, study_res, repeats, log):
     """Rollout alone, update alone (task 0 and, for HN-PPO, task 5), evaluation from the study."""
     study = study_res["study"]
-    rollout, update = _split_programs(config, run_cl.get_env(config.env))
+    rollout, update = _split_programs(config, study_lib.get_env(config.env))
     carry = study_res["states"]["carry_task0"]
     slot0 = 0
     carry, traj, critic = _block(rollout(carry, slot0, 0))  # compile + warm-up
@@ -440,7 +441,7 @@ def _success(env_config, n_worlds, eval_seed, act, params):
 
     from hnppo_jax.evaluate import make_evaluate
 
-    evaluate = make_evaluate(env_config, n_worlds, eval_seed, run_cl.get_env(env_config), policy=act)
+    evaluate = make_evaluate(env_config, n_worlds, eval_seed, study_lib.get_env(env_config), policy=act)
     return float(jax.device_get(jax.jit(evaluate)(params, 0)["success"]))
 
 

@@ -72,18 +72,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def load_study(run_dir: Path, after_task, parser):
     """``(study record, TrainConfig, checkpoint path, task position K)``, or a parser error."""
-    from experiments import run_cl
+    from hnppo_jax import study as study_lib
 
     study_path = run_dir / "study.json"
     if not study_path.is_file():
         parser.error(f"{study_path} not found: RUN_DIR must be a folder that run_cl wrote")
     try:
         study = json.loads(study_path.read_text())
-        config = run_cl.config_from_study(study)
+        config = study_lib.config_from_study(study)
     except (OSError, ValueError, TypeError, KeyError) as exc:
         parser.error(f"{study_path} is not a study this version can read ({type(exc).__name__}: {exc})")
     if after_task is None:
-        ck = run_cl._last_checkpoint(run_dir)
+        ck = study_lib.last_checkpoint(run_dir)
         if ck is None:
             parser.error(f"{run_dir} has no finished task (no checkpoints/after_task_<i> with its progress file)")
         after_task = int(ck.name.rsplit("_", 1)[1])
@@ -91,7 +91,7 @@ def load_study(run_dir: Path, after_task, parser):
         if after_task >= len(study["tasks"]):
             parser.error(f"--after-task {after_task}: the study has {len(study['tasks'])} task positions")
         ck = run_dir / "checkpoints" / f"after_task_{after_task}"
-        if not (ck.is_dir() and run_cl._progress_path(ck).is_file()):
+        if not (ck.is_dir() and study_lib.progress_path(ck).is_file()):
             parser.error(f"{ck} is not a finished checkpoint")
     return study, config, ck, after_task
 
@@ -113,12 +113,12 @@ def load_agents(config, study, ck, parser):
     """``(progs, agents, actors, progress)`` of a finished checkpoint, or a parser error."""
     import jax.numpy as jnp
 
-    from experiments import run_cl
+    from hnppo_jax import study as study_lib
 
-    progs = run_cl.agent_programs(config)
+    progs = study_lib.agent_programs(config)
     agents = progs["init"](jnp.asarray(study["seeds"], jnp.uint32))
     try:
-        agents, actors, progress = run_cl._load_checkpoint(ck, agents, progs["actor"](agents, 0))
+        agents, actors, progress = study_lib.load_checkpoint(ck, agents, progs["actor"](agents, 0))
     except Exception as exc:  # orbax / msgpack / json raise many types for a damaged or foreign file
         parser.error(f"{ck} could not be loaded ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
                      "it is damaged or was written by another version")
@@ -151,13 +151,13 @@ def main(argv=None) -> dict:
     import jax
     import numpy as np
 
-    from experiments import run_cl
+    from hnppo_jax import study as study_lib
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     progs, agents, actors, progress = load_agents(config, study, ck, parser)
     # The study's own (cached) program when nothing but the worlds changed.
-    evaluate = (run_cl.eval_program(env, n_worlds, eval_seed, True) if args.stochastic
-                else run_cl.eval_program(env, n_worlds, eval_seed))
+    evaluate = (study_lib.eval_program(env, n_worlds, eval_seed, True) if args.stochastic
+                else study_lib.eval_program(env, n_worlds, eval_seed))
     rows = {}
     for t in tasks:
         actor = study_actor(config, study, progs, agents, actors, k, t, args.per_task_eval)

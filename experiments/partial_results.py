@@ -22,18 +22,18 @@ def main(argv=None):
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, default=None, help="where to write (default: RUN_DIR)")
     args = p.parse_args(argv)
-    from experiments import run_cl
+    from hnppo_jax import study as study_lib
 
     study_path = args.run_dir / "study.json"
     if not study_path.is_file():
         p.error(f"{study_path} not found")
-    ck = run_cl._last_checkpoint(args.run_dir)
+    ck = study_lib.last_checkpoint(args.run_dir)
     if ck is None:
         p.error(f"{args.run_dir} has no finished task (no checkpoints/after_task_<i> with its progress file)")
     record = json.loads(study_path.read_text())
-    progress = json.loads(run_cl._progress_path(ck).read_text())
+    progress = json.loads(study_lib.progress_path(ck).read_text())
     k, n = progress["done_tasks"], len(record["tasks"])
-    config = run_cl.config_from_study(record)
+    config = study_lib.config_from_study(record)
     for key in ("rows", "door_rows", "dist_rows"):  # [K][seeds][N] -> [K][seeds][K]
         progress[key] = [[seed_row[:k] for seed_row in row] for row in progress[key]]
     part = dict(record, tasks=record["tasks"][:k], partial={"done_tasks": k, "of": n})
@@ -41,8 +41,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     if out.resolve() != args.run_dir.resolve():
         shutil.copyfile(study_path, out / "study.json")
-    ns = argparse.Namespace(tasks=part["tasks"], seeds=record["seeds"], method=record["method"])
-    results = run_cl._write_outputs(out, part, config, ns, progress)
+    results = study_lib.write_outputs(out, part, config, record["method"], part["tasks"], record["seeds"], progress)
     print(json.dumps({"out": str(out), "done_tasks": k, "of": n,
                       "accuracy": results["metrics"]["mean"]["accuracy"],
                       "remembering": results["metrics"]["mean"]["remembering"]}))

@@ -50,11 +50,11 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from experiments import run_cl
+    from hnppo_jax import study as study_lib
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     # The study's own config, rebuilt from its recorded fields, with the task start replaced.
-    config = run_cl.config_from_study(study)
+    config = study_lib.config_from_study(study)
     hn = dataclasses.replace(config.hnppo, task_start=args.task_start)
     if args.mean_bound_coef is not None:
         try:
@@ -63,14 +63,14 @@ def main(argv=None):
             p.error(str(exc))
     config = dataclasses.replace(config, hnppo=hn)
     seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
-    progs = run_cl.agent_programs(config)
-    chunk = run_cl.chunk_program(config.program_key())
-    reset_envs = run_cl.reset_program(config.env, config.num_envs)
-    evaluate = run_cl.eval_program(config.env, config.eval_worlds, config.eval_seed)
+    progs = study_lib.agent_programs(config)
+    chunk = study_lib.chunk_program(config.program_key())
+    reset_envs = study_lib.reset_program(config.env, config.num_envs)
+    evaluate = study_lib.eval_program(config.env, config.eval_worlds, config.eval_seed)
     agents = progs["init"](seeds_arr)
-    agents, _, _ = run_cl._load_checkpoint(ck, agents, progs["actor"](agents, 0))
+    agents, _, _ = study_lib.load_checkpoint(ck, agents, progs["actor"](agents, 0))
     task = tasks[pos]
-    carry, slot = run_cl.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
+    carry, slot = study_lib.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
     curve = []
     start_eval = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))["success"]
     print(f"task {task} start ({args.task_start}): success {np.round(start_eval, 3).tolist()}", flush=True)

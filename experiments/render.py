@@ -170,13 +170,13 @@ def main(argv=None) -> dict:
 
     import jax
 
-    from experiments import run_cl
+    from hnppo_jax import study as study_lib
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     progs, agents, actors, _ = evaluate.load_agents(config, study, ck, parser)
     actor = jax.tree.map(lambda x: x[seeds.index(seed)],
                          evaluate.study_actor(config, study, progs, agents, actors, k, args.task))
-    ep = play_episode(run_cl.get_env(config.env), actor, args.task, args.world, steps, config.eval_seed)
+    ep = play_episode(study_lib.get_env(config.env), actor, args.task, args.world, steps, config.eval_seed)
     dt = config.env.physics.policy_dt
     captions = [f"{TASKS[args.task].name}  t {t * dt:4.1f} s  door {abs(ep['door_angle'][t]):.2f} rad  "
                 f"lever {abs(ep['lever_angle'][t]):.2f} rad  {'OPEN' if ep['success'][t] else ''}"

@@ -2,6 +2,9 @@
 
     python -m experiments.run_cl --method hnppo --tasks 0-5 --seeds 1,27182,31415 --preset cpu --out runs/NAME
 
+The argument parser and presets around :func:`hnppo_jax.study.run_study` (the study loop, its programs,
+checkpoints and outputs live there, for notebooks and other tools to call).
+
 Seeds are vmapped in one program. Per task: an agent/env start, then ``updates // eval_every`` calls of one
 compiled chunk program (``eval_every`` PPO updates), each followed by a held-out evaluation (the learning
 curve) and a progress line; after the task, row i of the accuracy matrix R and a checkpoint
@@ -21,17 +24,14 @@ accuracy_matrix.png, checkpoints/.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import functools
 import json
 import math
 import os
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 
 from experiments.presets import PRESETS
 
@@ -236,237 +236,9 @@ def build_config(args, parser):
 
 def config_record(config, args) -> dict:
     """The study's identity (what --resume compares); JSON-normalized."""
-    rec = {"config": dataclasses.asdict(config), "method": args.method, "tasks": list(args.tasks),
-           "seeds": list(args.seeds), "preset": args.preset, "per_task_eval": args.per_task_eval}
-    return json.loads(json.dumps(rec))
+    from hnppo_jax.study import study_record
 
-
-def study_identity(record: dict) -> dict:
-    """The part of a study record that decides its numbers.
-
-    The config is rebuilt through the current dataclasses, so a field added after the study was recorded
-    takes its default (the rule for new fields: their default is the old behaviour, e.g.
-    ``PPOLossConfig.mean_bound_coef = 0``). A plain-PPO method never reads the ``hnppo`` section, so a
-    change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
-    from hnppo_jax.train import HN_METHODS
-
-    if not isinstance(record.get("config"), dict):
-        return record
-    try:
-        config = json.loads(json.dumps(dataclasses.asdict(config_from_study(record))))
-    except (TypeError, ValueError, KeyError):  # not a config this version can build: compare as written
-        config = record["config"]
-    if record.get("method") not in HN_METHODS:
-        config = {k: v for k, v in config.items() if k != "hnppo"}
-    return {**record, "config": config}
-
-
-def config_from_study(study: dict):
-    """The TrainConfig recorded in a study.json (dataclasses rebuilt from their asdict form)."""
-    from door_mjx.env import EnvConfig
-    from hnppo_jax.hnppo import HNPPOConfig
-    from hnppo_jax.ppo_agent import PPOAgentConfig
-    from hnppo_jax.train import TrainConfig
-
-    cfg = dict(study["config"])
-
-    def rebuild(cls, d):
-        d = dict(d)
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            v = d[f.name]
-            if dataclasses.is_dataclass(f.default) and isinstance(v, dict):
-                d[f.name] = rebuild(type(f.default), v)
-            elif isinstance(v, list):
-                d[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        return cls(**d)
-
-    return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
-                       hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
-                       **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
-                          if k not in ("method", "env", "hnppo", "ppo")})
-
-# --------------------------------------------------------------------------------------------- programs
-
-
-@functools.lru_cache(maxsize=None)
-def get_env(env_config):
-    from door_mjx.env import DoorEnv
-
-    return DoorEnv(env_config)
-
-
-@functools.lru_cache(maxsize=None)
-def chunk_program(program_key):
-    import jax
-
-    from hnppo_jax.train import make_train_chunk
-
-    return jax.jit(jax.vmap(make_train_chunk(program_key, get_env(program_key.env)), in_axes=(0, None, None)))
-
-
-@functools.lru_cache(maxsize=None)
-def reset_program(env_config, num_envs):
-    import jax
-
-    from hnppo_jax.train import TrainConfig, make_reset_envs
-
-    cfg = TrainConfig(method="ppo", env=env_config, num_envs=num_envs, rollout_steps=1, minibatches=1,
-                      updates_per_task=1, eval_every=1)
-    return jax.jit(jax.vmap(make_reset_envs(cfg, get_env(env_config)), in_axes=(0, None)))
-
-
-@functools.lru_cache(maxsize=None)
-def eval_program(env_config, n_worlds, eval_seed, stochastic=False):
-    import jax
-
-    from hnppo_jax.evaluate import make_evaluate
-
-    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config), stochastic=stochastic),
-                            in_axes=(0, None)))
-
-
-@functools.lru_cache(maxsize=None)
-def agent_programs(config):
-    """Small agent-only programs (no env): init, task start, per-slot actor."""
-    import jax
-
-    from hnppo_jax import train
-
-    agent = train.make_agent(config)
-    init = jax.jit(jax.vmap(lambda seed: agent.init(train.init_key(train.seed_key(seed)))))
-    keys = jax.jit(jax.vmap(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
-                            in_axes=(0, None)))
-    begin = jax.jit(jax.vmap(agent.begin, in_axes=(0, None, 0)))
-    actor = jax.jit(jax.vmap(lambda s, slot: agent.params(s, slot)[0], in_axes=(0, None)))
-    return {"init": init, "keys": keys, "begin": begin, "actor": actor}
-
-
-# --------------------------------------------------------------------------------------------- checkpoints
-
-
-def _save_checkpoint(path: Path, agents, actors: dict, progress: dict) -> None:
-    """An orbax checkpoint of the agent states and per-task actors (`path/`), then the host-side progress
-    (`path.progress.json`, written atomically last: a checkpoint counts only once both exist)."""
-    import jax
-    import orbax.checkpoint as ocp
-    from flax import serialization
-
-    tree = {"agents": serialization.to_state_dict(jax.device_get(agents)),
-            "actors": {str(k): serialization.to_state_dict(jax.device_get(v)) for k, v in actors.items()}}
-    ocp.PyTreeCheckpointer().save(path.absolute(), tree, force=True)
-    tmp = path.with_suffix(".progress.tmp")
-    tmp.write_text(json.dumps(progress))
-    os.replace(tmp, _progress_path(path))
-
-
-def _progress_path(path: Path) -> Path:
-    return path.with_suffix(".progress.json")
-
-
-def _load_checkpoint(path: Path, agents_template, actor_template):
-    import jax
-    import jax.numpy as jnp
-    import orbax.checkpoint as ocp
-    from flax import serialization
-
-    tree = ocp.PyTreeCheckpointer().restore(path.absolute())
-    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
-    agents = serialization.from_state_dict(agents_template, tree["agents"])
-    actors = {int(k): to_jnp(serialization.from_state_dict(actor_template, v)) for k, v in tree["actors"].items()}
-    return to_jnp(agents), actors, json.loads(_progress_path(path).read_text())
-
-
-def _last_checkpoint(out: Path):
-    folder = out / "checkpoints"
-    done = [p for p in folder.glob("after_task_*") if p.is_dir() and _progress_path(p).is_file()] \
-        if folder.is_dir() else []
-    done.sort(key=lambda p: int(p.name.rsplit("_", 1)[1]))
-    return done[-1] if done else None
-
-
-# --------------------------------------------------------------------------------------------- outputs
-
-
-def _fmt_time(s: float) -> str:
-    s = int(max(s, 0))
-    return f"{s // 3600}h{(s % 3600) // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
-
-
-def _write_outputs(out: Path, record: dict, config, args, progress: dict) -> dict:
-    from hnppo_jax.metrics import aggregate_metrics, cl_metrics
-
-    tasks, seeds = list(args.tasks), list(args.seeds)
-    R = np.asarray(progress["rows"], np.float64).transpose(1, 0, 2)  # [seeds, N, N]
-    D = np.asarray(progress["door_rows"], np.float64).transpose(1, 0, 2)
-    per_seed = [cl_metrics(R[s]) for s in range(len(seeds))]
-    agg = aggregate_metrics(per_seed)
-    results = {
-        **record,
-        "accuracy_matrix": R.tolist(),
-        "door_angle_matrix": D.tolist(),
-        "distance_matrix": np.asarray(progress["dist_rows"], np.float64).transpose(1, 0, 2).tolist(),
-        "metrics": agg,
-        "after_training_success": [[float(R[s, i, i]) for i in range(len(tasks))] for s in range(len(seeds))],
-        "curves": progress["curves"],
-        "env_steps": progress["env_steps"],
-        "env_steps_per_task": [config.updates_per_task[t] * config.batch_size for t in tasks],
-        "nonfinite_updates": progress["nonfinite_updates"],
-        "nonfinite_resets": progress["nonfinite_resets"],
-        "wall_time_s": progress["wall_time_s"],
-    }
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    with open(out / "curves.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["method", "seed", "task_position", "task", "env_steps_task", "env_steps_total",
-                    "success", "door_angle", "distance", "train_success", "reward"])
-        offset = 0
-        for c in progress["curves"]:
-            for s, seed in enumerate(seeds):
-                for k, steps in enumerate(c["env_steps"]):
-                    w.writerow([args.method, seed, c["position"], c["task"], steps, offset + steps,
-                                c["success"][s][k], c["door_angle"][s][k], c["distance"][s][k], c["train_success"][s][k],
-                                c["reward"][s][k]])
-            offset += c["env_steps"][-1]
-    _plots(out, args, progress, R)
-    return results
-
-
-def _plots(out: Path, args, progress, R) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    offset = 0
-    for c in progress["curves"]:
-        x = offset + np.asarray(c["env_steps"])
-        y = np.asarray(c["success"])  # [seeds, points]
-        for s in range(y.shape[0]):
-            ax.plot(x, y[s], color=f"C{c['position'] % 10}", alpha=0.35, lw=1)
-        ax.plot(x, y.mean(0), color=f"C{c['position'] % 10}", lw=2, label=f"task {c['task']}")
-        offset = x[-1]
-        ax.axvline(offset, color="k", lw=0.5, alpha=0.3)
-    ax.set_xlabel("policy steps"); ax.set_ylabel("eval success rate"); ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"{args.method}: learning curves (seeds {','.join(map(str, args.seeds))})")
-    ax.legend(fontsize=7, ncol=3)
-    fig.tight_layout(); fig.savefig(out / "curves.png", dpi=110); plt.close(fig)
-
-    M = R.mean(0)
-    fig, ax = plt.subplots(figsize=(4, 3.5))
-    im = ax.imshow(M, vmin=0, vmax=1, cmap="viridis")
-    for i in range(M.shape[0]):
-        for j in range(M.shape[1]):
-            ax.text(j, i, f"{M[i, j]:.2f}", ha="center", va="center", fontsize=7,
-                    color="w" if M[i, j] < 0.5 else "k")
-    ticks = [str(t) for t in args.tasks]
-    ax.set_xticks(range(len(ticks)), ticks); ax.set_yticks(range(len(ticks)), ticks)
-    ax.set_xlabel("evaluated task j"); ax.set_ylabel("after training task i")
-    ax.set_title(f"{args.method}: mean R")
-    fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout(); fig.savefig(out / "accuracy_matrix.png", dpi=110); plt.close(fig)
+    return study_record(config, args.tasks, args.seeds, args.per_task_eval, method=args.method, preset=args.preset)
 
 
 # --------------------------------------------------------------------------------------------- main
@@ -481,6 +253,8 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
             old = json.loads(study.read_text())
         except (OSError, ValueError):
             parser.error(f"--out {out} holds an unreadable study.json; choose another --out")
+        from hnppo_jax.study import study_identity
+
         old, new = study_identity(old), study_identity(record)
         if old != new:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
@@ -492,134 +266,14 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
         parser.error(f"--out {out} is not empty and holds no study; choose another --out")
 
 
-def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task):
-    """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
-    fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
-    :func:`reset_program`)."""
-    import jax
-
-    from hnppo_jax import train
-
-    slot = train.agent_slot(config, pos)
-    k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
-    carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent), env_state=reset_envs(k_env, task),
-                            reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
-                            key=k_carry)
-    return carry, slot
-
 
 def run(config, args, log=print) -> dict:
-    import jax
-    import jax.numpy as jnp
+    """The study that ``args`` names (its --out, --resume, --stop-after-task, --per-task-eval)."""
+    from hnppo_jax.study import run_study
 
-    from door_mjx.tasks import TASKS
-    from hnppo_jax import train
-
-    out: Path = args.out
-    record = config_record(config, args)
-    tasks, seeds = tuple(args.tasks), tuple(args.seeds)
-    n_seeds = len(seeds)
-    seeds_arr = jnp.asarray(seeds, jnp.uint32)
-    progs = agent_programs(config)
-    chunk = chunk_program(config.program_key())
-    reset_envs = reset_program(config.env, config.num_envs)
-    evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed)
-
-    agents = progs["init"](seeds_arr)
-    actors: dict[int, object] = {}
-    progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
-                "nonfinite_resets": [], "wall_time_s": 0.0, "done_tasks": 0}
-    ck = _last_checkpoint(out) if args.resume else None
-    if ck is not None:
-        actor_template = progs["actor"](agents, 0)
-        agents, actors, progress = _load_checkpoint(ck, agents, actor_template)
-        log(f"[{args.method}] resuming {out} after task position {progress['done_tasks'] - 1}")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "checkpoints").mkdir(exist_ok=True)
-    (out / "study.json").write_text(json.dumps(record, indent=1))
-
-    t_start = time.time() - progress["wall_time_s"]
-    total_steps = sum(config.updates_per_task[t] * config.batch_size for t in tasks)
-    fresh = config.method in train.FRESH_PER_TASK
-    rate = None
-    for pos in range(progress["done_tasks"], len(tasks)):
-        task = tasks[pos]
-        carry, slot = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
-        curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
-                 "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds], "train_success": [[] for _ in seeds],
-                 "reward": [[] for _ in seeds]}
-        nf_updates = np.zeros(n_seeds, np.int64)
-        nf_resets = np.zeros(n_seeds, np.float64)
-        steps_task = 0
-        n_chunks = config.chunks(task)
-        for c in range(n_chunks):
-            t0 = time.time()
-            carry, m = chunk(carry, slot, task)
-            actor = progs["actor"](carry.agent, slot)
-            ev = jax.device_get(evaluate(actor, task))
-            m = jax.device_get(m)
-            dt = time.time() - t0
-            steps_task += config.eval_every * config.batch_size
-            progress["env_steps"] += config.eval_every * config.batch_size
-            nf_updates += np.asarray(m["nonfinite_updates"]).sum(1)
-            nf_resets += np.asarray(m["nonfinite_resets"]).sum(1) + np.asarray(ev["nonfinite_resets"])
-            curve["env_steps"].append(steps_task)
-            for s in range(n_seeds):
-                curve["success"][s].append(float(ev["success"][s]))
-                curve["door_angle"][s].append(float(ev["door_angle"][s]))
-                curve["distance"][s].append(float(ev["distance"][s]))
-                curve["train_success"][s].append(float(np.mean(m["train_success"][s])))
-                curve["reward"][s].append(float(np.mean(m["reward"][s])))
-            if c > 0 or pos > progress["done_tasks"] or rate is not None:
-                step_rate = n_seeds * config.eval_every * config.batch_size / dt
-                rate = step_rate if rate is None else 0.7 * rate + 0.3 * step_rate
-            eta = "?" if rate is None else _fmt_time((total_steps - progress["env_steps"]) * n_seeds / rate)
-            log(f"[{args.method}] task {task} ({TASKS[task].name}) {pos + 1}/{len(tasks)} chunk {c + 1}/{n_chunks} "
-                f"steps {progress['env_steps']}/{total_steps} per seed | {n_seeds * config.eval_every * config.batch_size / dt:.0f} "
-                f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
-                f"| nonfinite {nf_updates.tolist()} | elapsed {_fmt_time(time.time() - t_start)} eta {eta}")
-        agents = carry.agent
-        if fresh:
-            actors[pos] = progs["actor"](agents, slot)
-        # Row pos of R.
-        row = np.zeros((n_seeds, len(tasks)))
-        door_row = np.zeros((n_seeds, len(tasks)))
-        dist_row = np.zeros((n_seeds, len(tasks)))
-        for q, tq in enumerate(tasks):
-            if q == pos:  # the same program on the same params as the last curve point
-                row[:, q] = [curve["success"][s][-1] for s in range(n_seeds)]
-                door_row[:, q] = [curve["door_angle"][s][-1] for s in range(n_seeds)]
-                dist_row[:, q] = [curve["distance"][s][-1] for s in range(n_seeds)]
-                continue
-            if config.is_hn and not fresh:
-                actor = progs["actor"](agents, train.agent_slot(config, min(pos, q)))
-            elif fresh and args.per_task_eval == "own" and q < pos:
-                actor = actors[q]
-            else:
-                actor = actors[pos] if fresh else progs["actor"](agents, slot)
-            ev = jax.device_get(evaluate(actor, tq))
-            row[:, q] = ev["success"]
-            door_row[:, q] = ev["door_angle"]
-            dist_row[:, q] = ev["distance"]
-            nf_resets += np.asarray(ev["nonfinite_resets"])
-        progress["rows"].append(row.tolist())
-        progress["door_rows"].append(door_row.tolist())
-        progress["dist_rows"].append(dist_row.tolist())
-        progress["curves"].append(curve)
-        progress["nonfinite_updates"].append(nf_updates.tolist())
-        progress["nonfinite_resets"].append(nf_resets.tolist())
-        progress["done_tasks"] = pos + 1
-        progress["wall_time_s"] = time.time() - t_start
-        _save_checkpoint(out / "checkpoints" / f"after_task_{pos}", agents, actors, progress)
-        log(f"[{args.method}] task {task} done: R row {np.round(row, 3).tolist()} ({_fmt_time(progress['wall_time_s'])})")
-        if args.stop_after_task is not None and pos >= args.stop_after_task:
-            log(f"[{args.method}] stopping after task position {pos} (--stop-after-task)")
-            return {"stopped": True, "progress": progress}
-    # transpose for _write_outputs: progress rows are [N][seeds][N]
-    results = _write_outputs(out, record, config, args, progress)
-    log(f"[{args.method}] done: A {results['metrics']['mean']['accuracy']:.3f} "
-        f"REM {results['metrics']['mean']['remembering']:.3f} in {_fmt_time(results['wall_time_s'])}; {out}/results.json")
-    return results
+    return run_study(config, args.tasks, args.seeds, args.out, resume=args.resume,
+                     per_task_eval=args.per_task_eval, stop_after_task=args.stop_after_task,
+                     record=config_record(config, args), label=args.method, log=log)
 
 
 def main(argv=None) -> dict:

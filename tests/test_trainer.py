@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from experiments import run_cl
+from hnppo_jax import study as study_lib
 from hnppo_jax.metrics import cl_metrics
 
 METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
@@ -82,12 +83,12 @@ def test_seeds_differ_from_one_compile(runs):
     for m in METHODS:
         cfg = run_cl.build_config(run_cl.build_parser().parse_args(
             ["--method", m, "--out", "x", *SMOKE]), None)
-        kinds[cfg.program_key()] = run_cl.chunk_program(cfg.program_key())
+        kinds[cfg.program_key()] = study_lib.chunk_program(cfg.program_key())
     assert len(kinds) == 3  # ppo (ppo, ppo-finetune), hnppo (hnppo, hnppo-fresh), hnppo-fc
     for prog in kinds.values():
         assert prog._cache_size() == 1
     cfg = run_cl.build_config(run_cl.build_parser().parse_args(["--method", "ppo", "--out", "x", *SMOKE]), None)
-    assert run_cl.eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
+    assert study_lib.eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
 
 
 OUTPUT_RULE = ["--update-rule", "output", "--hnet-init", "bias", "--lr", "1e-3", "--max-grad-norm", "0.5",
@@ -500,5 +501,36 @@ def test_render_cli_writes_gif_and_mp4(runs, tmp_path, capsys):
     refused(["--task", "4", "--out", str(tmp_path / "x.gif")], "not trained by task position 1")
     refused(["--task", "1", "--seed", "9", "--out", str(tmp_path / "x.gif")], "not one of the study's seeds")
     refused(["--task", "1", "--world", "100000", "--out", str(tmp_path / "x.gif")], "--world must be <")
-    refused(["--task", "1", "--out", str(tmp_path)], "is a directory")
+    (tmp_path / "dir.gif").mkdir()
+    refused(["--task", "1", "--out", str(tmp_path / "dir.gif")], "is a directory")
     assert not (tmp_path / "x.gif").exists()
+
+
+def test_run_study_as_a_library_call(runs, tmp_path, monkeypatch):
+    """hnppo_jax.study.run_study, without a folder, returns the numbers the CLI wrote, writes nothing, and
+    reports every chunk and task to on_progress."""
+    from hnppo_jax.study import run_study
+
+    _, outs = runs
+    cli = _load(outs["hnppo"])
+    parser = run_cl.build_parser()
+    config = run_cl.build_config(parser.parse_args(["--method", "hnppo", "--out", "x", *SMOKE]), parser)
+    events = []
+    monkeypatch.chdir(tmp_path)
+    got = run_study(config, (0, 1), (1, 2), on_progress=events.append)
+    assert list(tmp_path.iterdir()) == []
+    numbers = ("accuracy_matrix", "door_angle_matrix", "distance_matrix", "metrics", "after_training_success",
+               "curves", "env_steps", "env_steps_per_task", "nonfinite_updates", "nonfinite_resets")
+    for k in numbers:
+        assert got[k] == cli[k], k
+    assert got["config"] == cli["config"] and got["method"] == "hnppo" and got["per_task_eval"] == "current"
+    chunks = [e for e in events if e["kind"] == "chunk"]
+    tasks = [e for e in events if e["kind"] == "task"]
+    assert len(chunks) == 2 * config.chunks(0) and [e["task"] for e in tasks] == [0, 1]
+    assert tasks[1]["row"] == np.asarray(cli["accuracy_matrix"])[:, 1, :].tolist()
+    assert chunks[-1]["success"] == [c[-1] for c in cli["curves"][1]["success"]]
+    for bad, message in (({"per_task_eval": "mine"}, "per_task_eval"), ({"resume": True}, "needs the study's folder")):
+        with pytest.raises(ValueError, match=message):
+            run_study(config, (0, 1), (1, 2), **bad)
+    with pytest.raises(ValueError, match="at least one task"):
+        run_study(config, (), (1,))

@@ -1,0 +1,471 @@
+"""A continual-learning study as a library call: ``run_study(config, tasks, seeds, out=None) -> results``.
+
+Seeds are vmapped in one program. Per task: an agent/env start, then ``updates // eval_every`` calls of one
+compiled chunk program (``eval_every`` PPO updates), each followed by a held-out evaluation (the learning
+curve); after the task, row i of the accuracy matrix R and (with ``out``) a checkpoint
+(``checkpoints/after_task_<i>/``, an orbax checkpoint of the agent states, and ``after_task_<i>.progress.json``).
+A resumed study ends with the same numbers as an uninterrupted one.
+
+R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j);
+ppo-finetune the current agent; ppo and hnppo-fresh (a new agent per task) the agent trained on task j
+when j <= i and the current agent when j > i (``per_task_eval="own"``), or the current agent (trained on
+task i) everywhere (``"current"``, the default: the reading that gives the paper's PPO its REM of 0.29;
+with ``own`` these methods cannot forget by construction).
+
+The compiled programs are cached per config (``functools.lru_cache`` on the frozen configs), so a second
+study with the same config in one process compiles nothing. ``experiments.run_cl`` is the command-line
+parser around :func:`run_study`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+PER_TASK_EVAL = ("current", "own")
+
+
+# --------------------------------------------------------------------------------------------- the record
+
+
+def study_record(config, tasks, seeds, per_task_eval: str = "current", method: str | None = None,
+                 preset: str | None = None) -> dict:
+    """The study's identity (written to study.json, compared on resume); JSON-normalized."""
+    rec = {"config": dataclasses.asdict(config), "method": method or config.method, "tasks": list(tasks),
+           "seeds": list(seeds), "preset": preset, "per_task_eval": per_task_eval}
+    return json.loads(json.dumps(rec))
+
+
+def study_identity(record: dict) -> dict:
+    """The part of a study record that decides its numbers.
+
+    The config is rebuilt through the current dataclasses, so a field added after the study was recorded
+    takes its default (the rule for new fields: their default is the old behaviour, e.g.
+    ``PPOLossConfig.mean_bound_coef = 0``). A plain-PPO method never reads the ``hnppo`` section, so a
+    change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
+    from hnppo_jax.train import HN_METHODS
+
+    if not isinstance(record.get("config"), dict):
+        return record
+    try:
+        config = json.loads(json.dumps(dataclasses.asdict(config_from_study(record))))
+    except (TypeError, ValueError, KeyError):  # not a config this version can build: compare as written
+        config = record["config"]
+    if record.get("method") not in HN_METHODS:
+        config = {k: v for k, v in config.items() if k != "hnppo"}
+    return {**record, "config": config}
+
+
+def config_from_study(study: dict):
+    """The TrainConfig recorded in a study.json (dataclasses rebuilt from their asdict form)."""
+    from door_mjx.env import EnvConfig
+    from hnppo_jax.hnppo import HNPPOConfig
+    from hnppo_jax.ppo_agent import PPOAgentConfig
+    from hnppo_jax.train import TrainConfig
+
+    cfg = dict(study["config"])
+
+    def rebuild(cls, d):
+        d = dict(d)
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            v = d[f.name]
+            if dataclasses.is_dataclass(f.default) and isinstance(v, dict):
+                d[f.name] = rebuild(type(f.default), v)
+            elif isinstance(v, list):
+                d[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        return cls(**d)
+
+    return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
+                       hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
+                       **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
+                          if k not in ("method", "env", "hnppo", "ppo")})
+
+
+# --------------------------------------------------------------------------------------------- programs
+
+
+@functools.lru_cache(maxsize=None)
+def get_env(env_config):
+    from door_mjx.env import DoorEnv
+
+    return DoorEnv(env_config)
+
+
+@functools.lru_cache(maxsize=None)
+def chunk_program(program_key):
+    import jax
+
+    from hnppo_jax.train import make_train_chunk
+
+    return jax.jit(jax.vmap(make_train_chunk(program_key, get_env(program_key.env)), in_axes=(0, None, None)))
+
+
+@functools.lru_cache(maxsize=None)
+def reset_program(env_config, num_envs):
+    import jax
+
+    from hnppo_jax.train import TrainConfig, make_reset_envs
+
+    cfg = TrainConfig(method="ppo", env=env_config, num_envs=num_envs, rollout_steps=1, minibatches=1,
+                      updates_per_task=1, eval_every=1)
+    return jax.jit(jax.vmap(make_reset_envs(cfg, get_env(env_config)), in_axes=(0, None)))
+
+
+@functools.lru_cache(maxsize=None)
+def eval_program(env_config, n_worlds, eval_seed, stochastic=False):
+    import jax
+
+    from hnppo_jax.evaluate import make_evaluate
+
+    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config), stochastic=stochastic),
+                            in_axes=(0, None)))
+
+
+@functools.lru_cache(maxsize=None)
+def agent_programs(config):
+    """Small agent-only programs (no env): init, task start, per-slot actor."""
+    import jax
+
+    from hnppo_jax import train
+
+    agent = train.make_agent(config)
+    init = jax.jit(jax.vmap(lambda seed: agent.init(train.init_key(train.seed_key(seed)))))
+    keys = jax.jit(jax.vmap(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
+                            in_axes=(0, None)))
+    begin = jax.jit(jax.vmap(agent.begin, in_axes=(0, None, 0)))
+    actor = jax.jit(jax.vmap(lambda s, slot: agent.params(s, slot)[0], in_axes=(0, None)))
+    return {"init": init, "keys": keys, "begin": begin, "actor": actor}
+
+
+
+# --------------------------------------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(path: Path, agents, actors: dict, progress: dict) -> None:
+    """An orbax checkpoint of the agent states and per-task actors (`path/`), then the host-side progress
+    (`path.progress.json`, written atomically last: a checkpoint counts only once both exist)."""
+    import jax
+    import orbax.checkpoint as ocp
+    from flax import serialization
+
+    tree = {"agents": serialization.to_state_dict(jax.device_get(agents)),
+            "actors": {str(k): serialization.to_state_dict(jax.device_get(v)) for k, v in actors.items()}}
+    ocp.PyTreeCheckpointer().save(path.absolute(), tree, force=True)
+    tmp = path.with_suffix(".progress.tmp")
+    tmp.write_text(json.dumps(progress))
+    os.replace(tmp, progress_path(path))
+
+
+def progress_path(path: Path) -> Path:
+    return path.with_suffix(".progress.json")
+
+
+def load_checkpoint(path: Path, agents_template, actor_template):
+    import jax
+    import jax.numpy as jnp
+    import orbax.checkpoint as ocp
+    from flax import serialization
+
+    tree = ocp.PyTreeCheckpointer().restore(path.absolute())
+    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    agents = serialization.from_state_dict(agents_template, tree["agents"])
+    actors = {int(k): to_jnp(serialization.from_state_dict(actor_template, v)) for k, v in tree["actors"].items()}
+    return to_jnp(agents), actors, json.loads(progress_path(path).read_text())
+
+
+def last_checkpoint(out: Path):
+    folder = out / "checkpoints"
+    done = [p for p in folder.glob("after_task_*") if p.is_dir() and progress_path(p).is_file()] \
+        if folder.is_dir() else []
+    done.sort(key=lambda p: int(p.name.rsplit("_", 1)[1]))
+    return done[-1] if done else None
+
+
+
+# --------------------------------------------------------------------------------------------- outputs
+
+
+def format_time(s: float) -> str:
+    s = int(max(s, 0))
+    return f"{s // 3600}h{(s % 3600) // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
+    """The results dict of a study (``record`` plus R per seed, metrics, curves, counts) from its progress."""
+    from hnppo_jax.metrics import aggregate_metrics, cl_metrics
+
+    tasks, seeds = list(tasks), list(seeds)
+    R = np.asarray(progress["rows"], np.float64).transpose(1, 0, 2)  # [seeds, N, N]
+    D = np.asarray(progress["door_rows"], np.float64).transpose(1, 0, 2)
+    per_seed = [cl_metrics(R[s]) for s in range(len(seeds))]
+    agg = aggregate_metrics(per_seed)
+    results = {
+        **record,
+        "accuracy_matrix": R.tolist(),
+        "door_angle_matrix": D.tolist(),
+        "distance_matrix": np.asarray(progress["dist_rows"], np.float64).transpose(1, 0, 2).tolist(),
+        "metrics": agg,
+        "after_training_success": [[float(R[s, i, i]) for i in range(len(tasks))] for s in range(len(seeds))],
+        "curves": progress["curves"],
+        "env_steps": progress["env_steps"],
+        "env_steps_per_task": [config.updates_per_task[t] * config.batch_size for t in tasks],
+        "nonfinite_updates": progress["nonfinite_updates"],
+        "nonfinite_resets": progress["nonfinite_resets"],
+        "wall_time_s": progress["wall_time_s"],
+    }
+    return results
+
+
+def write_outputs(out: Path, record: dict, config, method: str, tasks, seeds, progress: dict) -> dict:
+    """Write results.json, curves.csv and the two plots into ``out`` (each through a temporary file and a
+    rename, so a kill never leaves a half-written one); returns the results dict."""
+    results = build_results(record, config, tasks, seeds, progress)
+    seeds = list(seeds)
+    _atomic_text(out / "results.json", json.dumps(results, indent=1))
+    R = np.asarray(results["accuracy_matrix"])
+    tmp = out / "curves.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "seed", "task_position", "task", "env_steps_task", "env_steps_total",
+                    "success", "door_angle", "distance", "train_success", "reward"])
+        offset = 0
+        for c in progress["curves"]:
+            for s, seed in enumerate(seeds):
+                for k, steps in enumerate(c["env_steps"]):
+                    w.writerow([method, seed, c["position"], c["task"], steps, offset + steps,
+                                c["success"][s][k], c["door_angle"][s][k], c["distance"][s][k], c["train_success"][s][k],
+                                c["reward"][s][k]])
+            offset += c["env_steps"][-1]
+    os.replace(tmp, out / "curves.csv")
+    _plots(out, method, list(tasks), seeds, progress, R)
+    return results
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _save_figure(fig, path: Path) -> None:
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)
+
+
+def _plots(out: Path, method: str, tasks, seeds, progress, R) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    offset = 0
+    for c in progress["curves"]:
+        x = offset + np.asarray(c["env_steps"])
+        y = np.asarray(c["success"])  # [seeds, points]
+        for s in range(y.shape[0]):
+            ax.plot(x, y[s], color=f"C{c['position'] % 10}", alpha=0.35, lw=1)
+        ax.plot(x, y.mean(0), color=f"C{c['position'] % 10}", lw=2, label=f"task {c['task']}")
+        offset = x[-1]
+        ax.axvline(offset, color="k", lw=0.5, alpha=0.3)
+    ax.set_xlabel("policy steps"); ax.set_ylabel("eval success rate"); ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{method}: learning curves (seeds {','.join(map(str, seeds))})")
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout(); _save_figure(fig, out / "curves.png"); plt.close(fig)
+
+    M = R.mean(0)
+    fig, ax = plt.subplots(figsize=(4, 3.5))
+    im = ax.imshow(M, vmin=0, vmax=1, cmap="viridis")
+    for i in range(M.shape[0]):
+        for j in range(M.shape[1]):
+            ax.text(j, i, f"{M[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                    color="w" if M[i, j] < 0.5 else "k")
+    ticks = [str(t) for t in tasks]
+    ax.set_xticks(range(len(ticks)), ticks); ax.set_yticks(range(len(ticks)), ticks)
+    ax.set_xlabel("evaluated task j"); ax.set_ylabel("after training task i")
+    ax.set_title(f"{method}: mean R")
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout(); _save_figure(fig, out / "accuracy_matrix.png"); plt.close(fig)
+
+
+
+# --------------------------------------------------------------------------------------------- the study
+
+
+def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task):
+    """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
+    fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
+    :func:`reset_program`)."""
+    import jax
+
+    from hnppo_jax import train
+
+    slot = train.agent_slot(config, pos)
+    k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
+    carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent), env_state=reset_envs(k_env, task),
+                            reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
+                            key=k_carry)
+    return carry, slot
+
+
+
+def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_eval: str = "current",
+              stop_after_task: int | None = None, record: dict | None = None, label: str | None = None,
+              log: Callable[[str], None] | None = None, on_progress: Callable[[dict], None] | None = None) -> dict:
+    """Train ``config.method`` through ``tasks`` with every seed of ``seeds`` vmapped; returns the results dict.
+
+    ``out`` (a folder): write study.json, a checkpoint after every task, and at the end results.json,
+    curves.csv and the plots; ``resume=True`` continues after its last finished checkpoint (the caller
+    checks that the folder holds the same study). ``out=None``: nothing is written, the results come back.
+    ``per_task_eval``: ``"current"`` or ``"own"`` (module docstring). ``stop_after_task``: stop after that task
+    position and return ``{"stopped": True, "progress": ...}``. ``record``: the study's identity written
+    into study.json / results.json (default :func:`study_record`). ``label``: the method's name in logs
+    and plots (default ``config.method``). ``log(line)``: human progress lines. ``on_progress(event)``:
+    a dict after every chunk (``"kind": "chunk"``: task, position, chunk, env steps, per-seed eval
+    success, train success, steps/s) and every task (``"kind": "task"``: its R row per seed).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from door_mjx.tasks import TASKS
+    from hnppo_jax import train
+
+    if per_task_eval not in PER_TASK_EVAL:
+        raise ValueError(f"per_task_eval must be one of {PER_TASK_EVAL}, got {per_task_eval!r}")
+    tasks, seeds = tuple(int(t) for t in tasks), tuple(int(s) for s in seeds)
+    if not tasks or not seeds:
+        raise ValueError("run_study needs at least one task and one seed")
+    if resume and out is None:
+        raise ValueError("resume=True needs the study's folder (out)")
+    out = None if out is None else Path(out)
+    label = label or config.method
+    log = log or (lambda line: None)
+    emit = on_progress or (lambda event: None)
+    if record is None:
+        record = study_record(config, tasks, seeds, per_task_eval, method=label)
+    n_seeds = len(seeds)
+    seeds_arr = jnp.asarray(seeds, jnp.uint32)
+    progs = agent_programs(config)
+    chunk = chunk_program(config.program_key())
+    reset_envs = reset_program(config.env, config.num_envs)
+    evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed)
+
+    agents = progs["init"](seeds_arr)
+    actors: dict[int, object] = {}
+    progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
+                "nonfinite_resets": [], "wall_time_s": 0.0, "done_tasks": 0}
+    ck = last_checkpoint(out) if resume else None
+    if ck is not None:
+        actor_template = progs["actor"](agents, 0)
+        agents, actors, progress = load_checkpoint(ck, agents, actor_template)
+        log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints").mkdir(exist_ok=True)
+        _atomic_text(out / "study.json", json.dumps(record, indent=1))
+
+    t_start = time.time() - progress["wall_time_s"]
+    total_steps = sum(config.updates_per_task[t] * config.batch_size for t in tasks)
+    fresh = config.method in train.FRESH_PER_TASK
+    rate = None
+    for pos in range(progress["done_tasks"], len(tasks)):
+        task = tasks[pos]
+        carry, slot = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
+        curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
+                 "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds], "train_success": [[] for _ in seeds],
+                 "reward": [[] for _ in seeds]}
+        nf_updates = np.zeros(n_seeds, np.int64)
+        nf_resets = np.zeros(n_seeds, np.float64)
+        steps_task = 0
+        n_chunks = config.chunks(task)
+        for c in range(n_chunks):
+            t0 = time.time()
+            carry, m = chunk(carry, slot, task)
+            actor = progs["actor"](carry.agent, slot)
+            ev = jax.device_get(evaluate(actor, task))
+            m = jax.device_get(m)
+            dt = time.time() - t0
+            steps_task += config.eval_every * config.batch_size
+            progress["env_steps"] += config.eval_every * config.batch_size
+            nf_updates += np.asarray(m["nonfinite_updates"]).sum(1)
+            nf_resets += np.asarray(m["nonfinite_resets"]).sum(1) + np.asarray(ev["nonfinite_resets"])
+            curve["env_steps"].append(steps_task)
+            for s in range(n_seeds):
+                curve["success"][s].append(float(ev["success"][s]))
+                curve["door_angle"][s].append(float(ev["door_angle"][s]))
+                curve["distance"][s].append(float(ev["distance"][s]))
+                curve["train_success"][s].append(float(np.mean(m["train_success"][s])))
+                curve["reward"][s].append(float(np.mean(m["reward"][s])))
+            if c > 0 or pos > progress["done_tasks"] or rate is not None:
+                step_rate = n_seeds * config.eval_every * config.batch_size / dt
+                rate = step_rate if rate is None else 0.7 * rate + 0.3 * step_rate
+            eta = "?" if rate is None else format_time((total_steps - progress["env_steps"]) * n_seeds / rate)
+            emit({"kind": "chunk", "task": task, "position": pos, "chunk": c + 1, "chunks": n_chunks,
+                  "env_steps": progress["env_steps"], "total_env_steps": total_steps,
+                  "steps_per_s": n_seeds * config.eval_every * config.batch_size / dt,
+                  "success": [curve["success"][s][-1] for s in range(n_seeds)],
+                  "train_success": [curve["train_success"][s][-1] for s in range(n_seeds)]})
+            log(f"[{label}] task {task} ({TASKS[task].name}) {pos + 1}/{len(tasks)} chunk {c + 1}/{n_chunks} "
+                f"steps {progress['env_steps']}/{total_steps} per seed | {n_seeds * config.eval_every * config.batch_size / dt:.0f} "
+                f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
+                f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - t_start)} eta {eta}")
+        agents = carry.agent
+        if fresh:
+            actors[pos] = progs["actor"](agents, slot)
+        # Row pos of R.
+        row = np.zeros((n_seeds, len(tasks)))
+        door_row = np.zeros((n_seeds, len(tasks)))
+        dist_row = np.zeros((n_seeds, len(tasks)))
+        for q, tq in enumerate(tasks):
+            if q == pos:  # the same program on the same params as the last curve point
+                row[:, q] = [curve["success"][s][-1] for s in range(n_seeds)]
+                door_row[:, q] = [curve["door_angle"][s][-1] for s in range(n_seeds)]
+                dist_row[:, q] = [curve["distance"][s][-1] for s in range(n_seeds)]
+                continue
+            if config.is_hn and not fresh:
+                actor = progs["actor"](agents, train.agent_slot(config, min(pos, q)))
+            elif fresh and per_task_eval == "own" and q < pos:
+                actor = actors[q]
+            else:
+                actor = actors[pos] if fresh else progs["actor"](agents, slot)
+            ev = jax.device_get(evaluate(actor, tq))
+            row[:, q] = ev["success"]
+            door_row[:, q] = ev["door_angle"]
+            dist_row[:, q] = ev["distance"]
+            nf_resets += np.asarray(ev["nonfinite_resets"])
+        progress["rows"].append(row.tolist())
+        progress["door_rows"].append(door_row.tolist())
+        progress["dist_rows"].append(dist_row.tolist())
+        progress["curves"].append(curve)
+        progress["nonfinite_updates"].append(nf_updates.tolist())
+        progress["nonfinite_resets"].append(nf_resets.tolist())
+        progress["done_tasks"] = pos + 1
+        progress["wall_time_s"] = time.time() - t_start
+        if out is not None:
+            save_checkpoint(out / "checkpoints" / f"after_task_{pos}", agents, actors, progress)
+        emit({"kind": "task", "task": task, "position": pos, "row": row.tolist()})
+        log(f"[{label}] task {task} done: R row {np.round(row, 3).tolist()} ({format_time(progress['wall_time_s'])})")
+        if stop_after_task is not None and pos >= stop_after_task:
+            log(f"[{label}] stopping after task position {pos} (--stop-after-task)")
+            return {"stopped": True, "progress": progress}
+    if out is None:
+        results = build_results(record, config, tasks, seeds, progress)
+    else:
+        results = write_outputs(out, record, config, label, tasks, seeds, progress)
+    log(f"[{label}] done: A {results['metrics']['mean']['accuracy']:.3f} "
+        f"REM {results['metrics']['mean']['remembering']:.3f} in {format_time(results['wall_time_s'])}"
+        + (f"; {out}/results.json" if out is not None else ""))
+    return results
+
+
