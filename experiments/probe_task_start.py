@@ -4,7 +4,8 @@
                                            [--mean-bound-coef C] [--out F]
 
 Loads ``RUN_DIR/checkpoints/after_task_<K>`` (every seed of the study), starts the task at position K + 1
-with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network,
+with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network;
+``previous-output-reset``: that network with the actor's output layer at PPO's init;
 ``hnppo.HNPPOConfig.task_start``) and trains ``--chunks`` evaluation periods with the study's settings,
 printing each period's held-out success per seed and, at the end, the earlier tasks' success (held or not).
 A probe for one hypothesis at a time, not a study: nothing is written into RUN_DIR; ``--out`` writes the JSON.
@@ -22,7 +23,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
     p.add_argument("--after-task", type=int, required=True, help="the checkpoint's task position K")
-    p.add_argument("--task-start", choices=("drawn", "previous"), required=True)
+    p.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset"), required=True)
     p.add_argument("--chunks", type=int, default=4)
     p.add_argument("--mean-bound-coef", type=float, default=None,
                    help="replace the study's PPOLossConfig.mean_bound_coef for the probed task")

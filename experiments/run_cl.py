@@ -110,9 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "tasks held; hnppo_jax/head_step.py)")
     g.add_argument("--value-loss", choices=("max", "clipped_mse"), default=None,
                    help="value loss: max (PPO's) or clipped_mse (the HN-PPO reference's)")
-    g.add_argument("--task-start", choices=("drawn", "previous"), default=None,
+    g.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset"), default=None,
                    help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
-                        "the reference) or at the previous task's network (previous; head solve, earlier tasks held)")
+                        "the reference), at the previous task's network (previous; head solve, earlier tasks held), or there "
+                        "with the actor's output layer at PPO's init (previous-output-reset)")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
                    help="HN-PPO's Adam: torch (the reference, eps before bias correction) or optax")
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",

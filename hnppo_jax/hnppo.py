@@ -30,7 +30,7 @@ from flax import struct
 from hnppo_jax.guards import tree_select
 from hnppo_jax.head_step import solve_head_step
 from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, generate_params, hypernet_init, last_hidden,
-                                record_targets)
+                                output_layer_mask, ppo_init_flat, record_targets)
 from hnppo_jax.networks import NetworkSpec, Params, init_critic, unflatten_target
 from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
 from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
@@ -41,7 +41,7 @@ LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
 HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
 
 UPDATE_RULES = ("paper", "output")
-TASK_STARTS = ("drawn", "previous")
+TASK_STARTS = ("drawn", "previous", "previous-output-reset")
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> None:
@@ -74,6 +74,11 @@ class HNPPOConfig:
     hypernetwork maps the new N(0, 1) embedding (after training, a blend of the earlier tasks' weights that
     need not behave like any of them). ``previous``: exactly the previous task's generated network (as
     fine-tuning starts), set by one head solve at task start that holds every earlier task at its target.
+    ``previous-output-reset``: the same, but the actor's output layer (mean weight and bias, log-std) back
+    at PPO's init, so the new task keeps the previous task's features and critic but not its motor bias
+    (the last-layer reset of Nikishin et al. 2022, "The Primacy Bias in Deep RL"). Why: after the pull
+    doors, policies started at the previous network keep pulling on the push doors (x-slide mean +1.7 to
+    +2.1, past the action box, docs/RESULTS.md), where the door only opens when pushed.
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -252,8 +257,9 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
     theta = state.theta
-    if config.task_start == "previous":
-        theta = _start_at_previous(theta, embeddings, targets, task_id, config)
+    if config.task_start in ("previous", "previous-output-reset"):
+        theta = _start_at_previous(theta, embeddings, targets, task_id, config,
+                                   key=jax.random.fold_in(critic_key, 1))
     critic = None if config.generated_critic else init_critic(critic_key, config.network)
     return state.replace(
         theta=theta,
@@ -269,9 +275,10 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
 
 
 def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array, task_id: jax.Array,
-                       config: HNPPOConfig) -> Params:
+                       config: HNPPOConfig, key: jax.Array | None = None) -> Params:
     """The head changed (smallest change) so that task ``task_id`` generates the previous task's recorded
-    network while every earlier task keeps its own; unchanged for task 0."""
+    network (with ``previous-output-reset``: its actor output layer at PPO's init, drawn from ``key``) while
+    every earlier task keeps its own; unchanged for task 0."""
     kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
     features = last_hidden(theta, embeddings)
     outputs = features @ kernel + bias
@@ -279,6 +286,10 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     earlier = slots < task_id
     current = slots == task_id
     previous = targets[jnp.maximum(task_id - 1, 0)]
+    if config.task_start == "previous-output-reset":
+        spec = config.hypernet_spec
+        fresh = ppo_init_flat(jax.random.PRNGKey(0) if key is None else key, spec)
+        previous = jnp.where(output_layer_mask(spec), fresh, previous)
     desired = jnp.where(earlier[:, None], targets - outputs, 0.0)
     desired = jnp.where(current[:, None], (previous - outputs[task_id])[None, :], desired)
     d_kernel, d_bias, _ = solve_head_step(features, earlier | current, desired, config.head_ridge)

@@ -138,6 +138,13 @@ def ppo_init_flat(key: jax.Array, spec: HypernetSpec) -> jax.Array:
     return flatten_target(target, spec.target, spec.generated_critic)
 
 
+def output_layer_mask(spec: HypernetSpec) -> jax.Array:
+    """``[n_outputs]`` bool: the generated numbers of the actor's output layer (mean weight and bias, log-std)."""
+    pieces = [jnp.full((math.prod(shape),), path.startswith(("actor/mean/", "actor/log_std")), bool)
+              for path, shape in target_shapes(spec.target, spec.generated_critic).items()]
+    return jnp.concatenate(pieces)
+
+
 def _ppo_init_std(spec: HypernetSpec) -> jax.Array:
     """``[n_outputs]``: std of PPO's init per generated number; 0 for biases and the log-std."""
     pieces = []

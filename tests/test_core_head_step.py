@@ -264,3 +264,26 @@ def test_task_start_previous_starts_the_new_task_at_the_previous_tasks_network()
     np.testing.assert_array_equal(np.asarray(first.theta["head"]["kernel"]), np.asarray(theta_before["head"]["kernel"]))
     with pytest.raises(ValueError, match="task_start"):
         HNPPOConfig(task_start="best")
+
+
+def test_task_start_previous_output_reset_keeps_the_trunk_and_resets_the_output_layer():
+    """The new task starts at the previous task's network except the actor's mean layer and log-std, which
+    are PPO's init (mean weights of gain-0.01 scale, zero bias, the init log-std); earlier tasks held."""
+    from hnppo_jax.hypernet import output_layer_mask, ppo_init_flat
+
+    cfg = _output_config(task_start="previous-output-reset")
+    step = jax.jit(make_update_step(cfg))
+    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
+    spec = cfg.hypernet_spec
+    state = _two_tasks_then_the_third(cfg, step, start, batch_seed=50)
+    outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
+    mask = np.asarray(output_layer_mask(spec))
+    targets = np.asarray(state.targets)
+    assert 0 < mask.sum() < mask.size
+    np.testing.assert_allclose(outs[2][~mask], targets[1][~mask], atol=2e-5)  # trunk and critic: task 1's
+    init = np.asarray(ppo_init_flat(jax.random.PRNGKey(3), spec))
+    np.testing.assert_allclose(outs[2][mask & (init == 0)], 0.0, atol=2e-5)  # biases / log-std: the init's zeros
+    weights = mask & (np.asarray(ppo_init_flat(jax.random.PRNGKey(4), spec)) != 0)
+    assert np.std(outs[2][weights]) == pytest.approx(np.std(init[weights]), rel=0.3)  # PPO's scale
+    assert np.max(np.abs(outs[2][mask] - targets[1][mask])) > 1e-3  # not task 1's output layer
+    np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)  # both earlier tasks held
