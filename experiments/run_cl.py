@@ -293,7 +293,12 @@ def main(argv=None) -> dict:
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     log = (lambda *a, **k: None) if args.quiet else functools.partial(print, flush=True)
-    return run(config, args, log)
+    from hnppo_jax.study import CheckpointError
+
+    try:
+        return run(config, args, log)
+    except CheckpointError as exc:  # nothing was changed in --out: the damaged files are left for a look
+        parser.error(f"--resume: {exc}")
 
 
 if __name__ == "__main__":

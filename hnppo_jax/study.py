@@ -183,12 +183,45 @@ def load_checkpoint(path: Path, agents_template, actor_template):
     return to_jnp(agents), actors, json.loads(progress_path(path).read_text())
 
 
-def last_checkpoint(out: Path):
-    folder = out / "checkpoints"
-    done = [p for p in folder.glob("after_task_*") if p.is_dir() and progress_path(p).is_file()] \
-        if folder.is_dir() else []
+def finished_checkpoints(out: Path) -> list[Path]:
+    """The finished checkpoints of a study folder (orbax folder and progress file both there), oldest first."""
+    folder = Path(out) / "checkpoints"
+    done = [p for p in folder.glob("after_task_*") if p.is_dir() and progress_path(p).is_file()
+            and p.name.rsplit("_", 1)[1].isdigit()] if folder.is_dir() else []
     done.sort(key=lambda p: int(p.name.rsplit("_", 1)[1]))
+    return done
+
+
+def last_checkpoint(out: Path):
+    done = finished_checkpoints(out)
     return done[-1] if done else None
+
+
+class CheckpointError(RuntimeError):
+    """No finished checkpoint of a study could be loaded (every one damaged or from another version)."""
+
+
+def load_latest_intact(out: Path, agents_template, actor_template, log=lambda line: None):
+    """``(path, agents, actors, progress)`` of the newest finished checkpoint that loads, or None when the
+    study has none. A damaged one (cut, edited, foreign) is skipped with a log line and left as it is, so
+    the study goes on from the one before it (same numbers: every task is a pure function of its start);
+    :class:`CheckpointError` when none loads."""
+    done = finished_checkpoints(out)
+    failures = []
+    for ck in reversed(done):
+        try:
+            agents, actors, progress = load_checkpoint(ck, agents_template, actor_template)
+            if progress.get("done_tasks") != int(ck.name.rsplit("_", 1)[1]) + 1:
+                raise ValueError(f"its progress file says {progress.get('done_tasks')} finished tasks")
+        except Exception as exc:  # orbax, msgpack and json raise many types for a damaged file
+            reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''}"
+            failures.append(f"{ck.name} ({reason})")
+            log(f"checkpoint {ck} could not be loaded ({reason}); trying the one before it")
+            continue
+        return ck, agents, actors, progress
+    if failures:
+        raise CheckpointError(f"no checkpoint of {out} could be loaded: {'; '.join(failures)}")
+    return None
 
 
 
@@ -365,10 +398,9 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     actors: dict[int, object] = {}
     progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
                 "nonfinite_resets": [], "wall_time_s": 0.0, "done_tasks": 0}
-    ck = last_checkpoint(out) if resume else None
-    if ck is not None:
-        actor_template = progs["actor"](agents, 0)
-        agents, actors, progress = load_checkpoint(ck, agents, actor_template)
+    found = load_latest_intact(out, agents, progs["actor"](agents, 0), log) if resume else None
+    if found is not None:
+        _, agents, actors, progress = found
         log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

@@ -534,3 +534,32 @@ def test_run_study_as_a_library_call(runs, tmp_path, monkeypatch):
             run_study(config, (0, 1), (1, 2), **bad)
     with pytest.raises(ValueError, match="at least one task"):
         run_study(config, (), (1,))
+
+
+def test_resume_skips_a_damaged_checkpoint_and_refuses_when_none_loads(runs, capsys):
+    """A cut checkpoint (the files halved) is skipped: the study goes on from the one before and ends with the
+    uninterrupted numbers; with every checkpoint cut, --resume stops with a one-line error."""
+    import shutil
+
+    root, outs = runs
+    out = root / "ppo-damaged"
+    shutil.copytree(outs["ppo"], out)
+    (out / "results.json").unlink()
+
+    def cut(ck):
+        for f in ck.rglob("*"):
+            if f.is_file() and f.stat().st_size > 8:
+                f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+    cut(out / "checkpoints" / "after_task_1")
+    _run(out, "ppo", "--resume")
+    assert _numbers(_load(out)) == _numbers(_load(outs["ppo"]))
+    cut(out / "checkpoints" / "after_task_0")
+    cut(out / "checkpoints" / "after_task_1")
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    with pytest.raises(SystemExit) as exc:
+        _run(out, "ppo", "--resume")
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "no checkpoint of" in err and "after_task_1" in err and "after_task_0" in err and "Traceback" not in err
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
