@@ -203,9 +203,9 @@ class CheckpointError(RuntimeError):
 
 def load_latest_intact(out: Path, agents_template, actor_template, log=lambda line: None):
     """``(path, agents, actors, progress)`` of the newest finished checkpoint that loads, or None when the
-    study has none. A damaged one (cut, edited, foreign) is skipped with a log line and left as it is, so
-    the study goes on from the one before it (same numbers: every task is a pure function of its start);
-    :class:`CheckpointError` when none loads."""
+    study has none. A damaged one (cut, edited, foreign) is skipped with a log line (and rewritten when its
+    task finishes again), so the study goes on from the one before it (same numbers: every task is a pure
+    function of its start); :class:`CheckpointError` when none loads."""
     done = finished_checkpoints(out)
     failures = []
     for ck in reversed(done):
