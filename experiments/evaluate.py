@@ -24,43 +24,21 @@ import json
 import sys
 from pathlib import Path
 
+from experiments.cli_types import int_at_least
+
 METRICS = ("success", "door_angle", "distance", "lever_angle", "latch_cleared")
-
-
-def _positive(name):
-    def parse(s):
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be positive, got {v}")
-        return v
-    return parse
-
-
-def _nonneg(name):
-    def parse(s):
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {v}")
-        return v
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
-    p.add_argument("--after-task", type=_nonneg("--after-task"), default=None,
+    p.add_argument("--after-task", type=int_at_least("--after-task", 0), default=None,
                    help="task position K of the checkpoint (default: the last finished)")
     p.add_argument("--tasks", default=None, help="task ids to score, among those trained by K (default: all)")
-    p.add_argument("--worlds", type=_positive("--worlds"), default=None, help="evaluation worlds per task")
-    p.add_argument("--world-seed", type=_nonneg("--world-seed"), default=None,
+    p.add_argument("--worlds", type=int_at_least("--worlds", 1), default=None, help="evaluation worlds per task")
+    p.add_argument("--world-seed", type=int_at_least("--world-seed", 0), default=None,
                    help="seed of the world pool (default: the study's)")
-    p.add_argument("--eval-seed", type=_nonneg("--eval-seed"), default=None,
+    p.add_argument("--eval-seed", type=int_at_least("--eval-seed", 0), default=None,
                    help="seed of the reset noise (default: the study's)")
     p.add_argument("--per-task-eval", choices=("own", "current"), default=None,
                    help="plain PPO / hnppo-fresh: score each task with its own network, or the latest "

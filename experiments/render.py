@@ -23,6 +23,8 @@ import os
 import sys
 from pathlib import Path
 
+from experiments.cli_types import int_at_least
+
 FORMATS = (".gif", ".mp4")
 
 
@@ -33,31 +35,19 @@ def choose_gl() -> str:
     return os.environ["MUJOCO_GL"]
 
 
-def _int_at_least(name, low):
-    def parse(s):
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"{name} must be >= {low}, got {v}")
-        return v
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
-    p.add_argument("--task", type=_int_at_least("--task", 0), required=True, help="task id to play")
-    p.add_argument("--world", type=_int_at_least("--world", 0), default=0, help="evaluation world index")
+    p.add_argument("--task", type=int_at_least("--task", 0), required=True, help="task id to play")
+    p.add_argument("--world", type=int_at_least("--world", 0), default=0, help="evaluation world index")
     p.add_argument("--seed", type=int, default=None, help="which of the study's seeds (default: its first)")
-    p.add_argument("--after-task", type=_int_at_least("--after-task", 0), default=None,
+    p.add_argument("--after-task", type=int_at_least("--after-task", 0), default=None,
                    help="task position K of the checkpoint (default: the last finished)")
-    p.add_argument("--steps", type=_int_at_least("--steps", 1), default=None,
+    p.add_argument("--steps", type=int_at_least("--steps", 1), default=None,
                    help="policy steps to play (default: the episode length)")
-    p.add_argument("--width", type=_int_at_least("--width", 16), default=480)
-    p.add_argument("--height", type=_int_at_least("--height", 16), default=360)
-    p.add_argument("--fps", type=_int_at_least("--fps", 1), default=None,
+    p.add_argument("--width", type=int_at_least("--width", 16), default=480)
+    p.add_argument("--height", type=int_at_least("--height", 16), default=360)
+    p.add_argument("--fps", type=int_at_least("--fps", 1), default=None,
                    help="frames per second (default: real time, one frame per policy step)")
     p.add_argument("--out", type=Path, required=True, help="door.gif or door.mp4")
     return p
