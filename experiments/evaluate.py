@@ -11,7 +11,8 @@ own`` (the study's or this command's flag) each task's own; ppo-finetune: the cu
 on; default: the study's pool), ``--eval-seed`` the reset noise, ``--stochastic`` acts with draws from the
 Gaussian instead of its mean. Prints a table (mean over seeds, and per seed) and one JSON line; ``--out``
 also writes the JSON. Besides success it reports the diagnostics of ``hnppo_jax.evaluate.make_evaluate``
-(door angle, final distance, lever angle, latch cleared), which say where a lever door fails.
+(door angle, final distance, lever angle, latch cleared, the late-episode action mean), which say where
+a lever door fails.
 
 With the study's own settings the success column equals the study's accuracy matrix row K.
 """
@@ -26,7 +27,7 @@ from pathlib import Path
 
 from experiments.cli_types import int_at_least
 
-METRICS = ("success", "door_angle", "distance", "lever_angle", "latch_cleared")
+METRICS = ("success", "door_angle", "distance", "lever_angle", "lever_pressed", "latch_cleared")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -140,7 +141,7 @@ def main(argv=None) -> dict:
     for t in tasks:
         actor = study_actor(config, study, progs, agents, actors, k, t, args.per_task_eval)
         ev = jax.device_get(evaluate(actor, t))
-        rows[str(t)] = {m: np.asarray(ev[m], np.float64).tolist() for m in METRICS}
+        rows[str(t)] = {m: np.asarray(ev[m], np.float64).tolist() for m in METRICS + ("action_mean",)}
     result = {"run_dir": str(args.run_dir), "method": study["method"], "after_task": k, "seeds": study["seeds"],
               "per_task_eval": args.per_task_eval or study.get("per_task_eval"),
               "worlds": n_worlds, "world_seed": env.world_seed, "eval_seed": eval_seed,
@@ -157,6 +158,8 @@ def main(argv=None) -> dict:
         r = rows[str(t)]
         print(f"{str(t) + ' ' + TASKS[t].name:<22}" + "".join(f"{np.mean(r[m]):>15.3f}" for m in METRICS))
         print(f"{'':<22}" + "".join(f"{'[' + ' '.join(f'{x:.2f}' for x in r[m]) + ']':>15}" for m in METRICS))
+        print(f"{'':<22}action mean, 2nd half (x y z rz ry rx) per seed: "
+              + "  ".join("[" + " ".join(f"{x:+.2f}" for x in a) + "]" for a in r["action_mean"]))
     line = json.dumps(result)
     print(line)
     if args.out is not None:

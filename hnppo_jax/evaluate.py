@@ -14,7 +14,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from door_mjx.env import DoorEnv, EnvConfig
+from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
 from door_mjx.tasks import LEVER
 from door_mjx.worlds import eval_world_index
 from hnppo_jax.networks import actor_apply
@@ -43,10 +43,14 @@ def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
     ``success``: fraction of worlds whose door reached the success angle; ``door_angle``: mean over worlds
     of the largest |door angle| reached; ``distance``: mean final hook-to-knob distance (continuous
     companions of the success rate); ``lever_angle``: mean over the worlds of the largest |lever angle|
-    reached (0 on pull doors, which have no lever); ``latch_cleared``: fraction of lever worlds whose lever
-    turned past ``physics.latch_clear_angle`` at some step (the door is free only then; on pull doors 0).
+    reached (what the reward's lever term pays, either way; 0 on pull doors, which have no lever);
+    ``lever_pressed``: the same for the turn in the pressing direction only (grip down: the latch rises);
+    ``latch_cleared``: fraction of lever worlds whose lever was pressed past ``physics.latch_clear_angle``
+    at some step (the door is free only then; turning the grip up never frees it; on pull doors 0).
     Together they say where a lever door fails: the hook never reaches the lever (``distance``), reaches it
     but never turns it (``latch_cleared``), or turns it but does not swing the door (``door_angle``).
+    ``action_mean`` ``[action_dim]``: the policy's action before the env's clip, averaged over the worlds and
+    the second half of the episode (which way the hook pushes once it is at the handle; x first).
     ``nonfinite_resets``: diverged-physics resets during the evaluation.
     """
     if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
@@ -62,25 +66,33 @@ def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
         # The action noise has its own stream, so that the reset noise is the deterministic evaluation's.
         noise_key = jax.random.fold_in(jax.random.PRNGKey(eval_seed), 0xFFFFFFFF)  # no world index is this large
 
+        # Pressing the grip down turns the lever by -hinge_side * angle > 0 (the scripted opener's sign).
+        press_sign = -state.world.hinge_side.astype(jnp.float32)
+
         def step(c, t):
-            s, max_angle, max_lever, resets = c
+            s, max_angle, max_lever, max_press, resets, late_actions = c
             if stochastic:
                 action = gaussian_sample_policy(actor_params, s.obs, jax.random.fold_in(noise_key, t))
             else:
                 action = policy(actor_params, s.obs)
+            late_actions = late_actions + jnp.where(t >= length // 2, jnp.mean(action, 0), 0.0)
             s = jax.vmap(env.step)(s, action)
             max_angle = jnp.maximum(max_angle, jnp.abs(s.metrics["door_angle"]))
             max_lever = jnp.maximum(max_lever, jnp.abs(s.metrics["lever_angle"]))
-            return (s, max_angle, max_lever, resets + s.metrics["nonfinite_resets"]), None
+            max_press = jnp.maximum(max_press, press_sign * s.metrics["lever_angle"])
+            return (s, max_angle, max_lever, max_press, resets + s.metrics["nonfinite_resets"], late_actions), None
 
         zeros = jnp.zeros((n_worlds,), jnp.float32)
-        (state, max_angle, max_lever, resets), _ = jax.lax.scan(
-            step, (state, zeros, zeros, zeros), jnp.arange(length))
+        (state, max_angle, max_lever, max_press, resets, late_actions), _ = jax.lax.scan(
+            step, (state, zeros, zeros, zeros, zeros, jnp.zeros((ACTION_DIM,), jnp.float32)), jnp.arange(length))
         is_lever = state.world.handle == LEVER
         max_lever = jnp.where(is_lever, max_lever, 0.0)
+        max_press = jnp.where(is_lever, max_press, 0.0)
         return {"success": jnp.mean(state.success), "door_angle": jnp.mean(max_angle),
                 "distance": jnp.mean(state.metrics["distance"]), "lever_angle": jnp.mean(max_lever),
-                "latch_cleared": jnp.mean((is_lever & (max_lever > clear)).astype(jnp.float32)),
+                "lever_pressed": jnp.mean(max_press),
+                "latch_cleared": jnp.mean((is_lever & (max_press > clear)).astype(jnp.float32)),
+                "action_mean": late_actions / (length - length // 2),
                 "nonfinite_resets": jnp.sum(resets)}
 
     return evaluate

@@ -313,3 +313,15 @@ def test_render_frames_show_the_door_move():
     door = np.abs(frames[2].astype(int) - frames[0]).mean()
     assert 0 < caption < door and door > 5
     assert np.abs(frames[1, 20:].astype(int) - frames[0, 20:]).max() == 0  # the caption only touches the top
+
+
+def test_pressing_a_lever_turns_it_by_minus_hinge_side(scripted_runs):
+    """The sign hnppo_jax.evaluate's lever_pressed / latch_cleared rely on: the scripted opener, which only
+    presses the grip down, opens every lever door with -hinge_side * lever angle past the latch angle."""
+    task_ids, _, _, out = scripted_runs
+    state, trace = out[True]
+    lever_angle = np.asarray(trace["lever_angle"])
+    side = np.asarray(state.world.hinge_side, np.float64)
+    for i in np.flatnonzero(np.isin(task_ids, [2, 3, 4, 5])):
+        opened = int(np.argmax(np.abs(np.asarray(trace["door_angle"])[i]) >= 0.2))
+        assert -side[i] * lever_angle[i, opened] > EnvConfig().physics.latch_clear_angle, (task_ids[i], side[i])

@@ -413,7 +413,8 @@ def test_evaluate_cli_reproduces_the_study_row(runs, method, capsys):
         row = got["tasks"][str(t)]
         assert row["success"] == pytest.approx(np.asarray(r["accuracy_matrix"])[:, 1, q].tolist())
         assert row["distance"] == pytest.approx(np.asarray(r["distance_matrix"])[:, 1, q].tolist(), rel=1e-5)
-        assert row["lever_angle"] == [0.0, 0.0] and row["latch_cleared"] == [0.0, 0.0]  # pull doors
+        assert row["lever_angle"] == row["lever_pressed"] == row["latch_cleared"] == [0.0, 0.0]  # pull doors
+        assert np.asarray(row["action_mean"]).shape == (2, 6) and np.all(np.isfinite(row["action_mean"]))
     assert "pull-left-pull" in capsys.readouterr().out
     first = evaluate.main([str(outs[method]), "--after-task", "0", "--tasks", "0"])
     assert first["tasks"]["0"]["distance"] == pytest.approx(
