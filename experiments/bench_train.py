@@ -248,8 +248,9 @@ def _split_programs(config, env):
 
 
 class _Study:
-    """run_cl's programs for one config (fresh instances, nothing shared with run_cl's caches but the env)
-    and its per-task start, as run_cl.run does it."""
+    """The study's programs for one config (fresh instances of hnppo_jax.study's builders, nothing shared
+    with its caches but the env) and its per-task start, as hnppo_jax.study.run_study does it; separate so
+    that compile time and each phase can be timed on their own."""
 
     def __init__(self, config):
         self.config = config
