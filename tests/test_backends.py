@@ -111,8 +111,9 @@ def test_evaluate_scores_any_policy_on_the_same_worlds(cenv):
     actor = init_actor(jax.random.PRNGKey(0), NetworkSpec())
     default = jax.jit(make_evaluate(config, 3, 0, cenv))(actor, 0)
     explicit = jax.jit(make_evaluate(config, 3, 0, cenv, policy=gaussian_mean_policy))(actor, 0)
-    assert default == explicit
+    same = lambda x, y: all(jax.tree.leaves(jax.tree.map(lambda u, v: bool(jnp.all(u == v)), x, y)))  # noqa: E731
+    assert same(default, explicit)
     still = jax.jit(make_evaluate(config, 3, 0, cenv, policy=lambda p, obs: jnp.zeros(obs.shape[:-1] + (ACTION_DIM,))))
     a, b = still(actor, 0), still(jax.tree_util.tree_map(lambda x: x + 1.0, actor), 0)
-    assert a == b
+    assert same(a, b)
     assert float(a["distance"]) != float(default["distance"])  # the policy, not the params, acted
