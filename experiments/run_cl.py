@@ -293,12 +293,14 @@ def main(argv=None) -> dict:
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     log = (lambda *a, **k: None) if args.quiet else functools.partial(print, flush=True)
-    from hnppo_jax.study import CheckpointError
+    from hnppo_jax.study import CheckpointError, StudyWriteError
 
     try:
         return run(config, args, log)
     except CheckpointError as exc:  # nothing was changed in --out: the damaged files are left for a look
         parser.error(f"--resume: {exc}")
+    except StudyWriteError as exc:  # a full disk: what finished is on disk, the message says how to go on
+        parser.exit(1, f"{parser.prog}: error: {exc}\n")
 
 
 if __name__ == "__main__":

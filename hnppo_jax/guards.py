@@ -23,3 +23,19 @@ def tree_all_finite(tree: Any) -> jax.Array:
 def tree_select(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
     """Leafwise ``where(pred, on_true, on_false)`` for two pytrees of the same structure (pred is scalar)."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def keep_finite_per_seed(new: Any, fallback: Any) -> tuple[Any, jax.Array]:
+    """``(healed, ok)``: for every seed (the leading axis of each leaf) whose entries in ``new`` are not all
+    finite, that seed's slice of ``fallback`` instead; ``ok`` [seeds] says which seeds were kept.
+
+    The update already refuses a non-finite step, so a non-finite parameter can only come from outside the
+    update (a flipped bit, a hand-edited state, a bug in a user's own agent). This is the study's second line:
+    it runs on the state between chunks, where one seed's failure must not cost the other seeds anything.
+    """
+    ok = jax.vmap(tree_all_finite)(new)
+
+    def pick(a, b):
+        return jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree_util.tree_map(pick, new, fallback), ok

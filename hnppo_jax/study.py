@@ -132,6 +132,16 @@ def eval_program(env_config, n_worlds, eval_seed, stochastic=False):
 
 
 @functools.lru_cache(maxsize=None)
+def finite_guard_program():
+    """The jitted :func:`hnppo_jax.guards.keep_finite_per_seed` (one compile per state shape)."""
+    import jax
+
+    from hnppo_jax.guards import keep_finite_per_seed
+
+    return jax.jit(keep_finite_per_seed)
+
+
+@functools.lru_cache(maxsize=None)
 def agent_programs(config):
     """Small agent-only programs (no env): init, task start, per-slot actor."""
     import jax
@@ -201,11 +211,21 @@ class CheckpointError(RuntimeError):
     """No finished checkpoint of a study could be loaded (every one damaged or from another version)."""
 
 
-def load_latest_intact(out: Path, agents_template, actor_template, log=lambda line: None):
+class StudyWriteError(RuntimeError):
+    """Writing a study's checkpoint or outputs failed (a full disk, a read-only folder); what was finished
+    before is intact and ``--resume`` continues from it."""
+
+
+def load_latest_intact(out: Path, agents_template, actor_template, log=lambda line: None, record: dict | None = None):
     """``(path, agents, actors, progress)`` of the newest finished checkpoint that loads, or None when the
-    study has none. A damaged one (cut, edited, foreign) is skipped with a log line (and rewritten when its
-    task finishes again), so the study goes on from the one before it (same numbers: every task is a pure
-    function of its start); :class:`CheckpointError` when none loads."""
+    study has none. A damaged one (cut, edited, non-finite, or written by another study: its progress file
+    carries the study record, compared with ``record`` when given) is skipped with a log line (and rewritten
+    when its task finishes again), so the study goes on from the one before it (same numbers: every task is a
+    pure function of its start); :class:`CheckpointError` when none loads."""
+    import jax
+
+    from hnppo_jax.guards import tree_all_finite
+
     done = finished_checkpoints(out)
     failures = []
     for ck in reversed(done):
@@ -213,6 +233,10 @@ def load_latest_intact(out: Path, agents_template, actor_template, log=lambda li
             agents, actors, progress = load_checkpoint(ck, agents_template, actor_template)
             if progress.get("done_tasks") != int(ck.name.rsplit("_", 1)[1]) + 1:
                 raise ValueError(f"its progress file says {progress.get('done_tasks')} finished tasks")
+            if record is not None and "study" in progress and study_identity(progress["study"]) != study_identity(record):
+                raise ValueError("it was written by another study (its progress file records a different one)")
+            if not bool(jax.device_get(tree_all_finite((agents, actors)))):
+                raise ValueError("it holds non-finite parameters")
         except Exception as exc:  # orbax, msgpack and json raise many types for a damaged file
             reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''}"
             failures.append(f"{ck.name} ({reason})")
@@ -254,6 +278,7 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "env_steps_per_task": [config.updates_per_task[t] * config.batch_size for t in tasks],
         "nonfinite_updates": progress["nonfinite_updates"],
         "nonfinite_resets": progress["nonfinite_resets"],
+        "nonfinite_rollbacks": progress["nonfinite_rollbacks"],
         "wall_time_s": progress["wall_time_s"],
     }
     return results
@@ -267,6 +292,16 @@ def write_outputs(out: Path, record: dict, config, method: str, tasks, seeds, pr
     _atomic_text(out / "results.json", json.dumps(results, indent=1))
     R = np.asarray(results["accuracy_matrix"])
     tmp = out / "curves.csv.tmp"
+    try:
+        _write_curves(tmp, method, seeds, progress)
+        os.replace(tmp, out / "curves.csv")
+    finally:
+        tmp.unlink(missing_ok=True)
+    _plots(out, method, list(tasks), seeds, progress, R)
+    return results
+
+
+def _write_curves(tmp: Path, method: str, seeds, progress: dict) -> None:
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "seed", "task_position", "task", "env_steps_task", "env_steps_total",
@@ -279,21 +314,49 @@ def write_outputs(out: Path, record: dict, config, method: str, tasks, seeds, pr
                                 c["success"][s][k], c["door_angle"][s][k], c["distance"][s][k], c["train_success"][s][k],
                                 c["reward"][s][k]])
             offset += c["env_steps"][-1]
-    os.replace(tmp, out / "curves.csv")
-    _plots(out, method, list(tasks), seeds, progress, R)
-    return results
 
 
 def _atomic_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _save_figure(fig, path: Path) -> None:
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_failed(exc: OSError, what: str, out: Path) -> StudyWriteError:
+    """The error a failed write ends the study with: which file, why, what is intact, how to go on."""
+    import errno as errno_lib
+
+    name = errno_lib.errorcode.get(exc.errno, "") if exc.errno is not None else ""
+    last = last_checkpoint(out)
+    kept = (f"the last finished checkpoint, {last}, is intact" if last is not None
+            else "no task had finished, so no checkpoint was written")
+    fix = "free space and rerun" if exc.errno == errno_lib.ENOSPC else "fix the cause and rerun"
+    return StudyWriteError(f"writing {what} failed: {exc.strerror or exc}{f' ({name})' if name else ''}; {kept}; "
+                           f"{fix} the same command with --resume")
+
+
+def _remove_partial_checkpoint(path: Path) -> None:
+    """What a failed checkpoint write leaves: orbax's temporary folder and our progress temporary (the
+    finished-checkpoint rule already ignores them; removed so that a full disk gets its space back)."""
+    import shutil
+
+    for tmp in path.parent.glob(path.name + ".orbax-checkpoint-tmp*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    path.with_suffix(".progress.tmp").unlink(missing_ok=True)
+    if path.is_dir() and not progress_path(path).is_file():
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _plots(out: Path, method: str, tasks, seeds, progress, R) -> None:
@@ -397,15 +460,22 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}
     progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
-                "nonfinite_resets": [], "wall_time_s": 0.0, "done_tasks": 0}
-    found = load_latest_intact(out, agents, progs["actor"](agents, 0), log) if resume else None
+                "nonfinite_resets": [], "nonfinite_rollbacks": [], "wall_time_s": 0.0, "done_tasks": 0}
+    found = load_latest_intact(out, agents, progs["actor"](agents, 0), log, record) if resume else None
     if found is not None:
         _, agents, actors, progress = found
+        # Checkpoints written before the rollback guard existed had none to count.
+        progress.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(progress["done_tasks"])])
         log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
+    progress["study"] = record
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "checkpoints").mkdir(exist_ok=True)
-        _atomic_text(out / "study.json", json.dumps(record, indent=1))
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "checkpoints").mkdir(exist_ok=True)
+            _atomic_text(out / "study.json", json.dumps(record, indent=1))
+        except OSError as exc:
+            raise _write_failed(exc, str(out / "study.json"), out) from exc
+    keep_finite = finite_guard_program()
 
     t_start = time.time() - progress["wall_time_s"]
     total_steps = sum(config.updates_per_task[t] * config.batch_size for t in tasks)
@@ -419,11 +489,20 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                  "reward": [[] for _ in seeds]}
         nf_updates = np.zeros(n_seeds, np.int64)
         nf_resets = np.zeros(n_seeds, np.float64)
+        rollbacks = np.zeros(n_seeds, np.int64)
+        good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
         steps_task = 0
         n_chunks = config.chunks(task)
         for c in range(n_chunks):
             t0 = time.time()
             carry, m = chunk(carry, slot, task)
+            good, ok = keep_finite((carry.agent, carry.reward_norm), good)
+            ok = np.asarray(ok)
+            if not ok.all():
+                carry = carry.replace(agent=good[0], reward_norm=good[1])
+                rollbacks += ~ok
+                log(f"[{label}] task {task} chunk {c + 1}: non-finite learner state in seed(s) "
+                    f"{[seeds[i] for i in np.flatnonzero(~ok)]}; restored from before the chunk (nonfinite_rollbacks)")
             actor = progs["actor"](carry.agent, slot)
             ev = jax.device_get(evaluate(actor, task))
             m = jax.device_get(m)
@@ -482,10 +561,16 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         progress["curves"].append(curve)
         progress["nonfinite_updates"].append(nf_updates.tolist())
         progress["nonfinite_resets"].append(nf_resets.tolist())
+        progress["nonfinite_rollbacks"].append(rollbacks.tolist())
         progress["done_tasks"] = pos + 1
         progress["wall_time_s"] = time.time() - t_start
         if out is not None:
-            save_checkpoint(out / "checkpoints" / f"after_task_{pos}", agents, actors, progress)
+            ck = out / "checkpoints" / f"after_task_{pos}"
+            try:
+                save_checkpoint(ck, agents, actors, progress)
+            except OSError as exc:
+                _remove_partial_checkpoint(ck)
+                raise _write_failed(exc, f"checkpoint {ck}", out) from exc
         emit({"kind": "task", "task": task, "position": pos, "row": row.tolist()})
         log(f"[{label}] task {task} done: R row {np.round(row, 3).tolist()} ({format_time(progress['wall_time_s'])})")
         if stop_after_task is not None and pos >= stop_after_task:
@@ -494,7 +579,10 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     if out is None:
         results = build_results(record, config, tasks, seeds, progress)
     else:
-        results = write_outputs(out, record, config, label, tasks, seeds, progress)
+        try:
+            results = write_outputs(out, record, config, label, tasks, seeds, progress)
+        except OSError as exc:
+            raise _write_failed(exc, f"the outputs (results.json, curves.csv, plots) in {out}", out) from exc
     log(f"[{label}] done: A {results['metrics']['mean']['accuracy']:.3f} "
         f"REM {results['metrics']['mean']['remembering']:.3f} in {format_time(results['wall_time_s'])}"
         + (f"; {out}/results.json" if out is not None else ""))

@@ -564,3 +564,129 @@ def test_resume_skips_a_damaged_checkpoint_and_refuses_when_none_loads(runs, cap
     err = capsys.readouterr().err
     assert "no checkpoint of" in err and "after_task_1" in err and "after_task_0" in err and "Traceback" not in err
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
+
+
+def _copy_without_task_1(src, out):
+    """A copy of a finished smoke study as it was after task 0 (its task-1 checkpoint and outputs removed)."""
+    import shutil
+
+    shutil.copytree(src, out)
+    for name in ("results.json", "curves.csv", "curves.png", "accuracy_matrix.png"):
+        (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / "checkpoints" / "after_task_1")
+    study_lib.progress_path(out / "checkpoints" / "after_task_1").unlink()
+
+
+def test_full_disk_ends_with_a_message_and_resume_continues(runs, capsys, monkeypatch):
+    """ENOSPC while the task-1 checkpoint is written, then while results.json is written: each ends the run with
+    one line naming the file, the intact checkpoint and --resume, leaves no partial file, and a --resume after
+    space is freed ends with the uninterrupted numbers."""
+    import errno
+    from pathlib import Path
+
+    root, outs = runs
+    out = root / "ppo-full-disk"
+    _copy_without_task_1(outs["ppo"], out)
+    def task_0_files():
+        return {p: p.read_bytes() for p in (out / "checkpoints").rglob("*") if p.is_file() and "after_task_0" in str(p)}
+
+    first = task_0_files()
+    real_write_text = Path.write_text
+
+    def disk_full_at(name):
+        def write_text(self, *a, **k):
+            if self.name == name:
+                raise OSError(errno.ENOSPC, "No space left on device", str(self))
+            return real_write_text(self, *a, **k)
+        monkeypatch.setattr(Path, "write_text", write_text)
+
+    for name, what in (("after_task_1.progress.tmp", "checkpoint"), ("results.json.tmp", "outputs")):
+        disk_full_at(name)
+        with pytest.raises(SystemExit) as exc:
+            _run(out, "ppo", "--resume")
+        assert exc.value.code == 1
+        err = capsys.readouterr().err
+        assert f"writing {'the ' if what == 'outputs' else ''}{what}" in err and "No space left on device (ENOSPC)" in err
+        assert "after_task_0" in err if what == "checkpoint" else "after_task_1" in err
+        assert "free space and rerun the same command with --resume" in err and "Traceback" not in err
+        assert not [p for p in out.rglob("*") if ".tmp" in p.name or "orbax-checkpoint-tmp" in p.name]
+        assert not (out / "results.json").exists()
+        assert task_0_files() == first
+        assert (out / "checkpoints" / "after_task_1").is_dir() == (what == "outputs")
+        monkeypatch.undo()
+    _run(out, "ppo", "--resume")
+    assert _numbers(_load(out)) == _numbers(_load(outs["ppo"]))
+
+
+def test_resume_skips_a_foreign_or_nonfinite_checkpoint(runs, capsys):
+    """A task-1 checkpoint of the same shape from another study (ppo-finetune's), then one with a NaN in its
+    parameters: each is skipped, and the study goes on from task 0 to the uninterrupted numbers (reusing
+    either would change them)."""
+    import shutil
+
+    import jax
+    import jax.numpy as jnp
+
+    root, outs = runs
+    assert _load(outs["ppo"])["distance_matrix"] != _load(outs["ppo-finetune"])["distance_matrix"]
+    out = root / "ppo-foreign"
+    _copy_without_task_1(outs["ppo"], out)
+    ck = out / "checkpoints" / "after_task_1"
+    shutil.copytree(outs["ppo-finetune"] / "checkpoints" / "after_task_1", ck)
+    shutil.copyfile(study_lib.progress_path(outs["ppo-finetune"] / "checkpoints" / "after_task_1"),
+                    study_lib.progress_path(ck))
+    loud = ["--method", "ppo", "--out", str(out), *[a for a in SMOKE if a != "--quiet"], "--resume"]
+    run_cl.main(loud)
+    assert "after_task_1 could not be loaded (ValueError: it was written by another study" in capsys.readouterr().out
+    assert _numbers(_load(out)) == _numbers(_load(outs["ppo"]))
+
+    (out / "results.json").unlink()
+    parser = run_cl.build_parser()
+    config = run_cl.build_config(parser.parse_args(["--method", "ppo", "--out", "x", *SMOKE]), parser)
+    progs = study_lib.agent_programs(config)
+    template = progs["init"](jnp.asarray([1, 2], jnp.uint32))
+    agents, actors, progress = study_lib.load_checkpoint(ck, template, progs["actor"](template, 0))
+    leaves, treedef = jax.tree_util.tree_flatten(agents)
+    i = next(k for k, x in enumerate(leaves) if jnp.issubdtype(x.dtype, jnp.floating))
+    leaves[i] = leaves[i].at[(0,) * leaves[i].ndim].set(jnp.nan)
+    study_lib.save_checkpoint(ck, jax.tree_util.tree_unflatten(treedef, leaves), actors, progress)
+    run_cl.main(loud)
+    assert "after_task_1 could not be loaded (ValueError: it holds non-finite parameters)" in capsys.readouterr().out
+    assert _numbers(_load(out)) == _numbers(_load(outs["ppo"]))
+
+
+def test_nonfinite_learner_state_is_rolled_back_for_that_seed_only(runs, monkeypatch):
+    """NaN written into seed 1's parameters and its envs' velocities before the second chunk of task 0: the
+    envs restart (counted in nonfinite_resets), the parameters are restored from before the chunk (counted in
+    nonfinite_rollbacks, the evaluation repeats the first chunk's), and seed 2 ends with the numbers of the
+    study nobody touched."""
+    import jax
+    import jax.numpy as jnp
+
+    _, outs = runs
+    clean = _load(outs["ppo"])
+    parser = run_cl.build_parser()
+    config = run_cl.build_config(parser.parse_args(["--method", "ppo", "--out", "x", *SMOKE]), parser)
+    assert config.chunks(0) >= 2
+    real = study_lib.chunk_program(config.program_key())
+    calls = []
+
+    def poisoned(carry, slot, task):
+        calls.append(task)
+        if len(calls) == 2:
+            nan_seed0 = lambda x: x.at[0].set(jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+            data = carry.env_state.data
+            carry = carry.replace(agent=jax.tree_util.tree_map(nan_seed0, carry.agent),
+                                  env_state=carry.env_state.replace(data=data.replace(qvel=nan_seed0(data.qvel))))
+        return real(carry, slot, task)
+
+    monkeypatch.setattr(study_lib, "chunk_program", lambda key: poisoned)
+    got = study_lib.run_study(config, (0, 1), (1, 2))
+    assert got["nonfinite_rollbacks"] == [[1, 0], [0, 0]]
+    assert got["nonfinite_resets"][0][0] >= 1 and got["nonfinite_resets"][0][1] == clean["nonfinite_resets"][0][1]
+    c0 = got["curves"][0]
+    assert c0["success"][0][1] == c0["success"][0][0] and c0["distance"][0][1] == c0["distance"][0][0]
+    assert np.all(np.isfinite(got["accuracy_matrix"])) and np.all(np.isfinite(got["distance_matrix"]))
+    for k in ("accuracy_matrix", "distance_matrix", "door_angle_matrix", "after_training_success"):
+        assert got[k][1] == clean[k][1], k
+    assert [c["distance"][1] for c in got["curves"]] == [c["distance"][1] for c in clean["curves"]]
