@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--hidden-lr", float), ("--embedding-lr", float), ("--mean-bound-coef", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
         g.add_argument(flag, type=typ, default=None)
+    g.add_argument("--noise-correlation", type=float, default=None,
+                   help="exploration noise: lag-1 correlation rho in [0, 1) of each env's AR(1) noise within an "
+                        "episode (0: independent per step, the reference; TrainConfig.noise_correlation)")
     g.add_argument("--hnet-init", choices=("torch", "bias", "hyperfan"), default=None,
                    help="HN-PPO's hypernetwork init: torch (the reference), bias (head emits PPO's init), hyperfan")
     g.add_argument("--update-rule", choices=("paper", "output"), default=None,
@@ -229,7 +232,7 @@ def build_config(args, parser):
             minibatches=pick(args.minibatches, pre.minibatches), eval_every=eval_every,
             eval_worlds=pick(args.eval_worlds, pre.eval_worlds), gamma=pick(args.gamma, 0.99),
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
-            eval_seed=pick(args.eval_seed, 0))
+            eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0))
     except ValueError as exc:
         parser.error(str(exc))
     return config

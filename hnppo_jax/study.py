@@ -411,7 +411,7 @@ def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task):
     k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
     carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent), env_state=reset_envs(k_env, task),
                             reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
-                            key=k_carry)
+                            key=k_carry, noise=train.noise_init(config, len(seeds_arr)))
     return carry, slot
 
 

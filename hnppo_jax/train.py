@@ -27,13 +27,14 @@ always trains slot 0.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from door_mjx.env import DoorEnv, EnvConfig, EnvState
+from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig, EnvState
 from door_mjx.tasks import NUM_TASKS
 from hnppo_jax import evaluate as evaluate_lib
 from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task, task_params
@@ -57,6 +58,14 @@ class TrainConfig:
     chunk). ``ppo`` holds the plain-PPO baselines' settings, ``hnppo`` the HN-PPO ones (its
     ``generated_critic`` is set from the method). ``ppo-finetune`` restarts its Adam state at every task
     (as HN-PPO does), keeping the networks.
+
+    ``noise_correlation`` (rho): the rollout's exploration noise. 0 (the reference) draws each step's
+    standard-normal noise independently. rho > 0 makes each env's noise an AR(1) process within an episode,
+    ``eps_t = rho eps_(t-1) + sqrt(1 - rho^2) z_t`` (a fresh draw at each episode start): still N(0, 1) at
+    every step, so the PPO ratio keeps the policy's Gaussian log-prob, but the motion it explores is held for
+    about (1 + rho) / (1 - rho) steps. Temporally correlated action noise (Ornstein-Uhlenbeck in DDPG,
+    Lillicrap et al. 2016; coloured noise, Eberhard et al. ICLR 2023; gSDE in PPO, Raffin et al. CoRL 2021)
+    is the usual answer to tasks that need one direction sustained, as the lever doors do.
     """
 
     method: str = "hnppo"
@@ -74,6 +83,7 @@ class TrainConfig:
     gae_lambda: float = 0.95
     reward_clip: float = 10.0
     eval_seed: int = 0
+    noise_correlation: float = 0.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -99,6 +109,9 @@ class TrainConfig:
                              f"{self.batch_size} does not divide into {self.minibatches} minibatches")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma}, {self.gae_lambda}")
+        if isinstance(self.noise_correlation, bool) or not (
+                isinstance(self.noise_correlation, (int, float)) and 0.0 <= self.noise_correlation < 1.0):
+            raise ValueError(f"noise_correlation must be in [0, 1), got {self.noise_correlation!r}")
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
@@ -198,6 +211,15 @@ class TaskCarry:
     env_state: EnvState
     reward_norm: RewardNormalizerState
     key: jax.Array
+    noise: Any = None  # [num_envs, action] AR(1) exploration noise when config.noise_correlation > 0
+
+
+def noise_init(config: "TrainConfig", *batch: int):
+    """The carry's exploration-noise state at a task start (None for independent noise); ``batch``: leading
+    axes (the seeds)."""
+    if config.noise_correlation == 0:
+        return None
+    return jnp.zeros(batch + (config.num_envs, ACTION_DIM), jnp.float32)
 
 
 class Transition(NamedTuple):
@@ -255,7 +277,7 @@ def make_begin_task(config: TrainConfig, env: DoorEnv | None = None) -> Callable
     def begin_task(agent_state, slot, task_id, key):
         k_agent, k_env, k_carry = split_task_key(key)
         return TaskCarry(agent=agent.begin(agent_state, slot, k_agent), env_state=reset_envs(k_env, task_id),
-                         reward_norm=reward_normalizer_init(config.num_envs), key=k_carry)
+                         reward_norm=reward_normalizer_init(config.num_envs), key=k_carry, noise=noise_init(config))
 
     return begin_task
 
@@ -266,14 +288,21 @@ def make_rollout(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
     running reward normalizer and the key advance in ``carry`` (its agent is untouched). ``traj`` is a
     :class:`Transition` with leading ``[rollout_steps, num_envs]`` axes."""
     env = DoorEnv(config.env) if env is None else env
+    rho = float(config.noise_correlation)
 
     def rollout(carry: TaskCarry, actor, critic, task_id):
         def step(c, _):
-            env_state, rn, key = c
+            env_state, rn, key, noise = c
             key, k_act = jax.random.split(key)
             obs = env_state.obs
             mean, log_std = actor_apply(actor, obs)
-            action = gaussian_sample(k_act, mean, log_std)
+            if rho == 0:
+                action = gaussian_sample(k_act, mean, log_std)
+            else:
+                z = jax.random.normal(k_act, mean.shape, mean.dtype)
+                start = (env_state.steps == 0)[:, None]
+                noise = jnp.where(start, z, rho * noise + math.sqrt(1.0 - rho * rho) * z)
+                action = mean + jnp.exp(log_std) * noise
             log_prob = gaussian_log_prob(mean, log_std, action)
             value = critic_apply(critic, obs)
             env_state, final_obs = jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(env_state, action, task_id)
@@ -283,11 +312,11 @@ def make_rollout(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
             tr = Transition(obs=obs, action=action, log_prob=log_prob, value=value, reward=reward,
                             raw_reward=env_state.reward, done=done, final_obs=final_obs,
                             success=env_state.metrics["success"], nonfinite_resets=env_state.metrics["nonfinite_resets"])
-            return (env_state, rn, key), tr
+            return (env_state, rn, key, noise), tr
 
-        (env_state, rn, key), traj = jax.lax.scan(
-            step, (carry.env_state, carry.reward_norm, carry.key), None, length=config.rollout_steps)
-        return carry.replace(env_state=env_state, reward_norm=rn, key=key), traj
+        (env_state, rn, key, noise), traj = jax.lax.scan(
+            step, (carry.env_state, carry.reward_norm, carry.key, carry.noise), None, length=config.rollout_steps)
+        return carry.replace(env_state=env_state, reward_norm=rn, key=key, noise=noise), traj
 
     return rollout
 

@@ -5,6 +5,7 @@ inspect those outputs. Programs are cached per config inside run_cl, so reruns (
 reuse the compiled programs. Budget: ~3 chunk programs + 1 eval + 1 env-reset compile.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -140,6 +141,8 @@ BAD = [
     (["--eval-worlds", "0"], "must be positive"),
     (["--minibatches", "3"], "does not divide into 3 minibatches"),
     (["--updates-per-task", "3", "--eval-every", "2"], "multiples of eval_every"),
+    (["--noise-correlation", "1.0"], "noise_correlation must be in [0, 1)"),
+    (["--noise-correlation", "nan"], "noise_correlation must be in [0, 1)"),
 ]
 
 
@@ -284,6 +287,38 @@ def test_rollout_and_learn_compose_to_the_chunk():
                                    atol=1e-7, err_msg=k)
     for a, b in zip(jax.tree_util.tree_leaves(ref_carry), jax.tree_util.tree_leaves(carry)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def test_correlated_exploration_noise():
+    """noise_correlation=rho: the rollout's noise (action - mean) / std is N(0, 1) with lag-1 correlation rho
+    within episodes; rho=0 keeps the independent draw (and no noise state in the carry)."""
+    import jax
+
+    from door_mjx.env import DoorEnv, EnvConfig
+    from hnppo_jax import train
+    from hnppo_jax.networks import actor_apply
+
+    base = train.TrainConfig(method="ppo", env=EnvConfig(episode_length=16, backend="mujoco"), num_envs=8,
+                             rollout_steps=64, updates_per_task=1, epochs=1, minibatches=1, eval_every=1)
+    env = DoorEnv(base.env)
+    for rho in (0.0, 0.9):
+        cfg = dataclasses.replace(base, noise_correlation=rho)
+        agent = train.make_agent(cfg)
+        key = jax.random.PRNGKey(0)
+        carry = train.make_begin_task(cfg, env)(agent.init(key), 0, 0, key)
+        assert (carry.noise is None) == (rho == 0)
+        actor, critic = agent.params(carry.agent, 0)
+        carry, traj = jax.jit(train.make_rollout(cfg, env))(carry, actor, critic, 0)
+        mean, log_std = actor_apply(actor, traj.obs)
+        eps = np.asarray((traj.action - mean) / np.exp(log_std))  # [steps, envs, 6]
+        same_episode = np.asarray(traj.done[:-1] == 0)  # step t and t+1 in one episode
+        a, b = eps[:-1][same_episode], eps[1:][same_episode]
+        corr = float(np.mean(a * b) / np.sqrt(np.mean(a * a) * np.mean(b * b)))
+        assert abs(corr - rho) < 0.1, (rho, corr)
+        assert abs(float(np.var(eps)) - 1.0) < 0.35, (rho, np.var(eps))
+    for bad in (1.0, -0.1, True, float("nan")):
+        with pytest.raises(ValueError, match="noise_correlation"):
+            dataclasses.replace(base, noise_correlation=bad)
 
 
 def _config(*argv):
