@@ -1,7 +1,7 @@
 """Train a study's next task from one of its checkpoints with a chosen HN-PPO task start, and print the curve.
 
     python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4]
-                                           [--mean-bound-coef C] [--out F]
+                                           [--mean-bound-coef C] [--noise-correlation RHO] [--out F]
 
 Loads ``RUN_DIR/checkpoints/after_task_<K>`` (every seed of the study), starts the task at position K + 1
 with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network;
@@ -27,6 +27,8 @@ def main(argv=None):
     p.add_argument("--chunks", type=int, default=4)
     p.add_argument("--mean-bound-coef", type=float, default=None,
                    help="replace the study's PPOLossConfig.mean_bound_coef for the probed task")
+    p.add_argument("--noise-correlation", type=float, default=None,
+                   help="replace the study's TrainConfig.noise_correlation (AR(1) exploration noise) for the probed task")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     if args.mean_bound_coef is not None and not args.mean_bound_coef >= 0:
@@ -62,7 +64,11 @@ def main(argv=None):
             hn = dataclasses.replace(hn, loss=dataclasses.replace(hn.loss, mean_bound_coef=args.mean_bound_coef))
         except ValueError as exc:
             p.error(str(exc))
-    config = dataclasses.replace(config, hnppo=hn)
+    try:
+        config = dataclasses.replace(config, hnppo=hn, noise_correlation=(
+            config.noise_correlation if args.noise_correlation is None else args.noise_correlation))
+    except ValueError as exc:
+        p.error(str(exc))
     seeds_arr = jnp.asarray(study["seeds"], jnp.uint32)
     progs = study_lib.agent_programs(config)
     chunk = study_lib.chunk_program(config.program_key())
@@ -89,7 +95,7 @@ def main(argv=None):
         held[str(tasks[q])] = np.asarray(ev["success"]).tolist()
     print(f"earlier tasks after the probe: {json.dumps(held)}")
     out = {"run_dir": str(args.run_dir), "after_task": args.after_task, "task": task, "task_start": args.task_start,
-           "mean_bound_coef": config.hnppo.loss.mean_bound_coef,
+           "mean_bound_coef": config.hnppo.loss.mean_bound_coef, "noise_correlation": config.noise_correlation,
            "seeds": study["seeds"], "start_success": np.asarray(start_eval).tolist(), "curve": curve,
            "earlier_tasks_success": held}
     if args.out is not None:

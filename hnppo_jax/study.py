@@ -347,6 +347,16 @@ def _write_failed(exc: OSError, what: str, out: Path) -> StudyWriteError:
                            f"{fix} the same command with --resume")
 
 
+def _remove_stale_temporaries(out: Path) -> None:
+    """A killed run's leftovers (our ``*.tmp`` files, orbax's temporary checkpoint folders): never trusted
+    (see :func:`finished_checkpoints`), removed when the study resumes so that they do not pile up."""
+    import shutil
+
+    for p in list(out.glob("*.tmp*")) + list((out / "checkpoints").glob("*.tmp")) + list(
+            (out / "checkpoints").glob("*.orbax-checkpoint-tmp*")):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
 def _remove_partial_checkpoint(path: Path) -> None:
     """What a failed checkpoint write leaves: orbax's temporary folder and our progress temporary (the
     finished-checkpoint rule already ignores them; removed so that a full disk gets its space back)."""
@@ -470,6 +480,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     progress["study"] = record
     if out is not None:
         try:
+            if resume and out.is_dir():
+                _remove_stale_temporaries(out)
             out.mkdir(parents=True, exist_ok=True)
             (out / "checkpoints").mkdir(exist_ok=True)
             _atomic_text(out / "study.json", json.dumps(record, indent=1))

@@ -387,6 +387,16 @@ def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
     assert "is not a finished checkpoint" in capsys.readouterr().err
 
 
+def test_probe_task_start_refuses_a_bad_noise_correlation(runs, capsys):
+    from experiments import probe_task_start
+
+    _, outs = runs
+    with pytest.raises(SystemExit) as exc:
+        probe_task_start.main([str(outs["hnppo"]), "--after-task", "0", "--task-start", "previous",
+                               "--noise-correlation", "1.5"])
+    assert exc.value.code == 2 and "noise_correlation must be in [0, 1)" in capsys.readouterr().err
+
+
 def test_steps_to_level_per_seed_and_the_pace_table():
     from experiments import report
 
@@ -649,8 +659,12 @@ def test_full_disk_ends_with_a_message_and_resume_continues(runs, capsys, monkey
         assert task_0_files() == first
         assert (out / "checkpoints" / "after_task_1").is_dir() == (what == "outputs")
         monkeypatch.undo()
+    stale = [out / "checkpoints" / "after_task_1.orbax-checkpoint-tmp-99", out / "results.json.tmp"]
+    stale[0].mkdir()
+    stale[1].write_text("{")  # what a SIGKILL leaves: removed on --resume
     _run(out, "ppo", "--resume")
     assert _numbers(_load(out)) == _numbers(_load(outs["ppo"]))
+    assert not any(p.exists() for p in stale)
 
 
 def test_resume_skips_a_foreign_or_nonfinite_checkpoint(runs, capsys):
@@ -725,3 +739,43 @@ def test_nonfinite_learner_state_is_rolled_back_for_that_seed_only(runs, monkeyp
     for k in ("accuracy_matrix", "distance_matrix", "door_angle_matrix", "after_training_success"):
         assert got[k][1] == clean[k][1], k
     assert [c["distance"][1] for c in got["curves"]] == [c["distance"][1] for c in clean["curves"]]
+
+
+def test_soak_repeats_give_the_same_numbers_in_bounded_memory(runs, tmp_path, capsys):
+    """experiments.soak, small: the smoke study twice in one process (its programs already compiled by the
+    fixture): the same numbers and no memory growth beyond the bound; bad input refused before any work."""
+    from experiments import soak
+
+    report = soak.main(["--method", "ppo", "--tasks", "0,1", "--seeds", "1,2", "--repeats", "2",
+                        "--out", str(tmp_path / "soak.json")])
+    assert report["ok"] and all(r["same_numbers"] for r in report["repeats"])
+    assert [len(r["rss_mb_after_task"]) for r in report["repeats"]] == [2, 2]
+    assert json.loads((tmp_path / "soak.json").read_text()) == report
+    for argv, message in ((["--repeats", "1"], "--repeats must be >= 2"), (["--bound-mb", "0"], "must be positive"),
+                          (["--out", str(tmp_path)], "is a directory")):
+        with pytest.raises(SystemExit) as exc:
+            soak.main(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_kill_resume_classifies_where_a_kill_landed_and_refuses_bad_input(tmp_path, capsys):
+    """experiments.kill_resume's bookkeeping (the kills themselves: its own run, docs/RELIABILITY.md)."""
+    from experiments import kill_resume
+
+    ck = tmp_path / "study" / "checkpoints"
+    ck.mkdir(parents=True)
+    assert kill_resume.landed(tmp_path / "study") == "between"
+    (ck / "after_task_0").mkdir()
+    assert kill_resume.landed(tmp_path / "study") == "checkpoint"  # orbax folder committed, progress not yet
+    (ck / "after_task_0.progress.json").write_text("{}")
+    assert kill_resume.landed(tmp_path / "study") == "between"
+    (tmp_path / "study" / "results.json.tmp").write_text("{")
+    assert kill_resume.landed(tmp_path / "study") == "output"
+    (ck / "after_task_1.orbax-checkpoint-tmp-123").mkdir()
+    assert kill_resume.landed(tmp_path / "study") == "checkpoint"
+    for argv, message in ((["--kills", "0", "--out", str(tmp_path / "k")], "--kills must be positive"),
+                          (["--out", str(tmp_path / "study")], "is not an empty folder")):
+        with pytest.raises(SystemExit) as exc:
+            kill_resume.main(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "k").exists()
