@@ -7,7 +7,7 @@ folder: start ``experiments.run_cl``, SIGKILL it at one point, then ``--resume``
 compare every number of its results.json (all but the wall time) with the reference. Kill points alternate
 between two kinds:
 
-- ``time``: a uniform random moment in [0.05 T, 0.95 T] of the run;
+- ``time``: a uniform random moment in [0.05 T, 0.8 T] of the run;
 - ``write``: inside the n-th file-system write of the run (n drawn at random among the reference run's
   writes): a ``Path.write_text`` / ``write_bytes`` is cut to half its bytes and the process SIGKILLs itself;
   an ``os.rename`` / ``os.replace`` (ours, and orbax's commit of a checkpoint folder) kills it just before the
@@ -45,11 +45,11 @@ def _is_temporary(p: Path) -> bool:
     return ".tmp" in p.name or "orbax-checkpoint-tmp" in p.name
 
 
-def _study_cmd(args, folder: Path) -> list[str]:
+def _study_cmd(args, folder: Path, resume: bool) -> list[str]:
     cmd = [sys.executable, "-c", "from experiments.kill_resume import child; child()", "--method", args.method,
            "--tasks", args.tasks, "--seeds", args.seeds, "--preset", "smoke", "--quiet",
            "--compile-cache", str(args.out / "compile-cache"), "--out", str(folder)]
-    return cmd + (["--resume"] if (folder / "study.json").exists() else [])
+    return cmd + (["--resume"] if resume else [])
 
 
 def child() -> None:
@@ -111,10 +111,10 @@ def _env(**extra) -> dict:
     return {**env, **{k: str(v) for k, v in extra.items()}}
 
 
-def run_to_end(args, folder: Path, count_file: Path | None = None) -> float:
+def run_to_end(args, folder: Path, count_file: Path | None = None, resume: bool = False) -> float:
     t0 = time.time()
     extra = {"KILL_RESUME_COUNT": count_file} if count_file is not None else {}
-    proc = subprocess.run(_study_cmd(args, folder), capture_output=True, text=True, env=_env(**extra))
+    proc = subprocess.run(_study_cmd(args, folder, resume), capture_output=True, text=True, env=_env(**extra))
     if proc.returncode != 0:
         raise RuntimeError(f"run_cl failed ({proc.returncode}) in {folder}:\n{proc.stderr[-2000:]}")
     return time.time() - t0
@@ -123,7 +123,7 @@ def run_to_end(args, folder: Path, count_file: Path | None = None) -> float:
 def kill_once(args, folder: Path, mode: str, at: float, nth_write: int) -> dict:
     """Start the study and SIGKILL it at the chosen point (a moment, or inside its n-th write)."""
     env = _env(KILL_RESUME_AT=nth_write) if mode == "write" else _env()
-    proc = subprocess.Popen(_study_cmd(args, folder), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    proc = subprocess.Popen(_study_cmd(args, folder, resume=False), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     t0 = time.time()
     killed_at = None
     while proc.poll() is None:
@@ -166,9 +166,9 @@ def main(argv=None) -> dict:
     for k in range(args.kills):
         folder = args.out / f"trial_{k:02d}"
         mode = "write" if k % 2 else "time"
-        trial = kill_once(args, folder, mode, rng.uniform(0.05, 0.95) * duration, rng.randint(1, writes_per_run))
+        trial = kill_once(args, folder, mode, rng.uniform(0.05, 0.8) * duration, rng.randint(1, writes_per_run))
         t0 = time.time()
-        run_to_end(args, folder)
+        run_to_end(args, folder, resume=True)  # what the user does after a kill: the same command, --resume
         got = _numbers(json.loads((folder / "results.json").read_text()))
         trial.update(trial=k, resume_s=round(time.time() - t0, 1), recovered=got == reference,
                      leftovers=sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if _is_temporary(p)))

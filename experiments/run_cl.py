@@ -266,7 +266,7 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
                          "choose another --out")
         if not resume:
             parser.error(f"--out {out} already holds this study; pass --resume to continue it or choose another --out")
-    elif out.is_dir() and any(out.iterdir()) and not resume:
+    elif out.is_dir() and any(not p.name.endswith(".tmp") for p in out.iterdir()) and not resume:
         parser.error(f"--out {out} is not empty and holds no study; choose another --out")
 
 

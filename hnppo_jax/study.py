@@ -483,8 +483,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
             if resume and out.is_dir():
                 _remove_stale_temporaries(out)
             out.mkdir(parents=True, exist_ok=True)
+            _atomic_text(out / "study.json", json.dumps(record, indent=1))  # first: a folder with it is a study
             (out / "checkpoints").mkdir(exist_ok=True)
-            _atomic_text(out / "study.json", json.dumps(record, indent=1))
         except OSError as exc:
             raise _write_failed(exc, str(out / "study.json"), out) from exc
     keep_finite = finite_guard_program()

@@ -773,6 +773,10 @@ def test_kill_resume_classifies_where_a_kill_landed_and_refuses_bad_input(tmp_pa
     assert kill_resume.landed(tmp_path / "study") == "output"
     (ck / "after_task_1.orbax-checkpoint-tmp-123").mkdir()
     assert kill_resume.landed(tmp_path / "study") == "checkpoint"
+    killed_at_once = tmp_path / "killed-while-writing-study-json"
+    killed_at_once.mkdir()
+    (killed_at_once / "study.json.tmp").write_text('{"conf')  # all a kill in the first write leaves
+    run_cl._check_out(killed_at_once, {}, False, run_cl.build_parser())  # a fresh start is allowed there
     for argv, message in ((["--kills", "0", "--out", str(tmp_path / "k")], "--kills must be positive"),
                           (["--out", str(tmp_path / "study")], "is not an empty folder")):
         with pytest.raises(SystemExit) as exc:
