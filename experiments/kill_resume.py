@@ -18,7 +18,8 @@ between two kinds:
 Each trial also records where the kill landed, from what the folder held right after it: ``checkpoint``
 (orbax's temporary folder, or a checkpoint folder without its progress file), ``output`` (a ``*.tmp`` beside
 results.json / curves.csv / the plots), ``between`` (only finished files), or ``finished`` (the process had
-already ended; not counted as a kill). A shared persistent compile cache keeps each restart cheap.
+already ended; not counted as a kill: a time trial that ends before its moment is drawn again at half the
+moment, up to three times). A shared persistent compile cache keeps each restart cheap.
 Writes ``OUT/report.json``; prints the table that docs/RELIABILITY.md quotes.
 """
 
@@ -166,7 +167,14 @@ def main(argv=None) -> dict:
     for k in range(args.kills):
         folder = args.out / f"trial_{k:02d}"
         mode = "write" if k % 2 else "time"
-        trial = kill_once(args, folder, mode, rng.uniform(0.05, 0.8) * duration, rng.randint(1, writes_per_run))
+        at, nth = rng.uniform(0.05, 0.8) * duration, rng.randint(1, writes_per_run)
+        trial = kill_once(args, folder, mode, at, nth)
+        for _ in range(3):  # a run faster than the reference ended before its moment: draw an earlier one
+            if trial["killed"] or mode != "time":
+                break
+            shutil.rmtree(folder)
+            at *= 0.5
+            trial = kill_once(args, folder, mode, at, nth)
         t0 = time.time()
         run_to_end(args, folder, resume=True)  # what the user does after a kill: the same command, --resume
         got = _numbers(json.loads((folder / "results.json").read_text()))
