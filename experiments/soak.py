@@ -73,7 +73,7 @@ def main(argv=None) -> dict:
     base = repeats[0]["rss_mb_after_task"][-1]
     growth = max(r["rss_mb_after_task"][-1] for r in repeats[1:]) - base
     ok = growth <= args.bound_mb and all(r["same_numbers"] for r in repeats)
-    report = {"method": args.method, "tasks": run_args.tasks, "seeds": run_args.seeds, "repeats": repeats,
+    report = {"method": args.method, "tasks": list(run_args.tasks), "seeds": list(run_args.seeds), "repeats": repeats,
               "baseline_mb": base, "growth_mb": round(growth, 1), "bound_mb": args.bound_mb, "ok": ok}
     print(f"{len(run_args.seeds)} seeds x {len(run_args.tasks)} tasks: RSS {base:.0f} MiB after repeat 1, "
           f"{growth:+.1f} MiB at most after later repeats (bound {args.bound_mb:g}): {'ok' if ok else 'FAILED'}")

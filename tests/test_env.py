@@ -116,9 +116,10 @@ def test_world_fields_same_for_mjx_and_mujoco(env):
         np.testing.assert_allclose(np.asarray(getattr(mx, name)), getattr(m, name), rtol=1e-6, atol=1e-7)
 
 
-def test_random_actions_stay_finite(env):
-    """256 envs x 1000 policy steps of random actions (with auto-reset through episodes)."""
-    b = 256
+def test_random_actions_stay_finite(cpu_env):
+    """256 envs x 1000 policy steps of random actions (with auto-reset through episodes) on the MuJoCo C
+    backend, which CPU training runs; the MJX scene's own check is the next test."""
+    env, b, chunks = cpu_env, 256, 10
     task_ids = jnp.arange(b) % 6
 
     @jax.jit
@@ -132,12 +133,30 @@ def test_random_actions_stay_finite(env):
 
     s = jax.jit(jax.vmap(env.reset, in_axes=(0, 0)))(jax.random.split(jax.random.PRNGKey(2), b), task_ids)
     bad, resets = 0, 0.0
-    for i in range(10):
+    for i in range(chunks):
         s, (bad_i, res_i) = chunk(s, jax.random.PRNGKey(100 + i))
         bad += int(np.asarray(bad_i).sum())
         resets += float(np.asarray(res_i).sum())
     assert bad == 0
-    assert resets <= 0.001 * b * 1000, resets  # diverged physics is rare (and reset when it happens)
+    assert resets <= 0.001 * b * 100 * chunks, resets  # diverged physics is rare (and reset when it happens)
+    assert np.all(np.isfinite(np.asarray(s.data.qpos)))
+
+
+def test_random_actions_stay_finite_on_mjx(env, batched):
+    """The MJX scene under random actions: one env per task, 3 episodes of 128 steps, with the step program
+    the tests above compiled (a scan of its own costs minutes to compile on CPU)."""
+    reset, step = batched
+    key = jax.random.PRNGKey(5)
+    resets = 0.0
+    for episode in range(3):
+        key, k_reset = jax.random.split(key)
+        s = reset(jax.random.split(k_reset, 6), ALL_TASKS, jnp.arange(6) + 20 * episode)
+        for _ in range(128):
+            key, k = jax.random.split(key)
+            s = step(s, jax.random.uniform(k, (6, ACTION_DIM), minval=-1.0, maxval=1.0))
+            assert np.all(np.isfinite(np.asarray(s.obs))) and np.all(np.isfinite(np.asarray(s.reward)))
+            resets += float(np.asarray(s.metrics["nonfinite_resets"]).sum())
+    assert resets <= 2, resets  # diverged physics is rare (and reset when it happens)
     assert np.all(np.isfinite(np.asarray(s.data.qpos)))
 
 
@@ -199,11 +218,14 @@ def test_fidelity_fast_timestep_against_1ms(scripted_runs):
     assert np.median(diff) < 0.02 and diff.max() < 0.2, (np.median(diff), diff.max())
 
 
-def test_brax_env_api(env):
+def test_brax_env_api(cpu_env):
+    """brax's training wrappers around our env (on the MuJoCo C backend: the API is the same for both, and
+    compiling brax's wrappers around MJX-JAX took a minute here)."""
     from brax.envs.wrappers import training as brax_wrappers
 
     from door_mjx.brax_env import BraxDoorEnv
 
+    env = cpu_env
     benv = brax_wrappers.wrap(BraxDoorEnv(task=2, env=env), episode_length=4, action_repeat=1)
     s = jax.jit(benv.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
     step = jax.jit(benv.step)
