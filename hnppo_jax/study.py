@@ -358,13 +358,12 @@ def _remove_stale_temporaries(out: Path) -> None:
 
 
 def _remove_partial_checkpoint(path: Path) -> None:
-    """What a failed checkpoint write leaves: orbax's temporary folder and our progress temporary (the
-    finished-checkpoint rule already ignores them; removed so that a full disk gets its space back)."""
+    """What a failed checkpoint write leaves: the study's temporaries (:func:`_remove_stale_temporaries`) and
+    an orbax folder without its progress file (the finished-checkpoint rule already ignores them; removed so
+    that a full disk gets its space back)."""
     import shutil
 
-    for tmp in path.parent.glob(path.name + ".orbax-checkpoint-tmp*"):
-        shutil.rmtree(tmp, ignore_errors=True)
-    path.with_suffix(".progress.tmp").unlink(missing_ok=True)
+    _remove_stale_temporaries(path.parent.parent)
     if path.is_dir() and not progress_path(path).is_file():
         shutil.rmtree(path, ignore_errors=True)
 
