@@ -113,10 +113,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "tasks held; hnppo_jax/head_step.py)")
     g.add_argument("--value-loss", choices=("max", "clipped_mse"), default=None,
                    help="value loss: max (PPO's) or clipped_mse (the HN-PPO reference's)")
-    g.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset"), default=None,
+    g.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset", "transfer-gated"), default=None,
                    help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
-                        "the reference), at the previous task's network (previous; head solve, earlier tasks held), or there "
-                        "with the actor's output layer at PPO's init (previous-output-reset)")
+                        "the reference), at the previous task's network (previous; head solve, earlier tasks held), there "
+                        "with the actor's output layer at PPO's init (previous-output-reset), or, per seed, previous "
+                        "when that network already opens the new door on training worlds, else the output reset "
+                        "(transfer-gated)")
+    g.add_argument("--transfer-threshold", type=float, default=None,
+                   help="transfer-gated start: the previous network's success on the new task (fresh training "
+                        "worlds) at or above which it is kept (default 0.5)")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
                    help="HN-PPO's Adam: torch (the reference, eps before bias correction) or optax")
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
@@ -210,6 +215,7 @@ def build_config(args, parser):
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
             task_start=pick(args.task_start, hn_default.task_start),
+            transfer_threshold=pick(args.transfer_threshold, hn_default.transfer_threshold),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
@@ -222,7 +228,10 @@ def build_config(args, parser):
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
         hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
-                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr, args.task_start)
+                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr, args.task_start,
+                   args.transfer_threshold)
+        if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
+            parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
         if method not in HN_METHODS and any(v is not None for v in hn_only):
             parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
                          f"apply to the hnppo methods, not {method}")

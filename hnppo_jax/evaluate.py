@@ -96,3 +96,27 @@ def make_evaluate(env_config: EnvConfig, n_worlds: int, eval_seed: int = 0,
                 "nonfinite_resets": jnp.sum(resets)}
 
     return evaluate
+
+
+def make_train_world_success(env: DoorEnv, n_worlds: int, policy: Callable = gaussian_mean_policy) -> Callable:
+    """Build ``success(actor_params, task_id, key) -> scalar``: the deterministic policy's success rate over
+    ``n_worlds`` episodes on worlds drawn from the task's *training* pool (``env.reset`` without a world
+    index, worlds and reset noise from ``key``).
+
+    What a trainer may look at before it trains a task (the held-out worlds of :func:`make_evaluate` stay
+    for the reported numbers): the transfer-gated task start uses it to ask whether the previous task's
+    network already opens the new door.
+    """
+    if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
+        raise ValueError(f"n_worlds must be a positive int, got {n_worlds!r}")
+
+    def success(actor_params, task_id, key):
+        state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, n_worlds), task_id)
+
+        def step(s, _):
+            return jax.vmap(env.step)(s, policy(actor_params, s.obs)), None
+
+        state, _ = jax.lax.scan(step, state, None, length=env.config.episode_length)
+        return jnp.mean(state.success)
+
+    return success

@@ -41,7 +41,7 @@ LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
 HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
 
 UPDATE_RULES = ("paper", "output")
-TASK_STARTS = ("drawn", "previous", "previous-output-reset")
+TASK_STARTS = ("drawn", "previous", "previous-output-reset", "transfer-gated")
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> None:
@@ -79,6 +79,14 @@ class HNPPOConfig:
     (the last-layer reset of Nikishin et al. 2022, "The Primacy Bias in Deep RL"). Why: after the pull
     doors, policies started at the previous network keep pulling on the push doors (x-slide mean +1.7 to
     +2.1, past the action box, docs/RESULTS.md), where the door only opens when pushed.
+    ``transfer-gated``: per seed, ``previous`` when the previous task's network already opens the new task
+    (its deterministic success on ``transfer_worlds`` fresh training-distribution worlds of the new task is
+    at least ``transfer_threshold``), else ``previous-output-reset``. Why: each of the two wins where the
+    other loses (six-task studies, docs/RESULTS.md): the kept network opens task 1 after task 0 in 0.26M
+    steps where the reset needs 0.79M, and one seed's task-2 network opened task 3 at 0.85 before any
+    training and lost it after the reset; the reset alone learns the push doors. The trainer measures the
+    success (it needs the env) and passes the decision to :func:`start_task`; ``state.start_transfer``
+    records the measured success (-1 at the first task).
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -102,6 +110,8 @@ class HNPPOConfig:
     update_rule: str = "paper"
     head_ridge: float = 1e-6
     task_start: str = "drawn"
+    transfer_threshold: float = 0.5
+    transfer_worlds: int = 32
 
     def __post_init__(self):
         if not isinstance(self.network, NetworkSpec):
@@ -130,6 +140,12 @@ class HNPPOConfig:
         _check_positive("head_ridge", self.head_ridge)
         if self.task_start not in TASK_STARTS:
             raise ValueError(f"HNPPOConfig.task_start must be one of {TASK_STARTS}, got {self.task_start!r}")
+        if isinstance(self.transfer_threshold, bool) or not (
+                isinstance(self.transfer_threshold, (int, float)) and 0.0 <= self.transfer_threshold <= 1.0):
+            raise ValueError(f"HNPPOConfig.transfer_threshold must be a success rate in [0, 1], "
+                             f"got {self.transfer_threshold!r}")
+        if isinstance(self.transfer_worlds, bool) or not isinstance(self.transfer_worlds, int) or self.transfer_worlds < 1:
+            raise ValueError(f"HNPPOConfig.transfer_worlds must be a positive int, got {self.transfer_worlds!r}")
         group_rates = (self.head_lr, self.head_bias_lr, self.hidden_lr, self.embedding_lr)
         if self.update_rule == "output" and any(v is not None for v in group_rates):
             raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
@@ -156,6 +172,9 @@ class HNPPOState:
     embedding_opt_state: Any           # Adam state of the current embedding row only
     critic_opt_state: Any
     skipped_steps: jax.Array           # int32, non-finite steps skipped since init
+    # task_start="transfer-gated": the previous network's success on this task at its start (-1: none
+    # measured); None otherwise, so that the other starts' states (and checkpoints) keep their structure.
+    start_transfer: jax.Array | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,7 +249,8 @@ def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
         theta_opt_state=_theta_opt_init(opts, theta, config),
         embedding_opt_state=opts.embedding.init(embeddings[0]),
         critic_opt_state=None if critic is None else opts.critic.init(critic),
-        skipped_steps=jnp.zeros((), jnp.int32))
+        skipped_steps=jnp.zeros((), jnp.int32),
+        start_transfer=jnp.full((), -1.0, jnp.float32) if config.task_start == "transfer-gated" else None)
 
 
 def _theta_opt_init(opts: HNPPOOptimizers, theta: Params, config: HNPPOConfig) -> Any:
@@ -239,15 +259,24 @@ def _theta_opt_init(opts: HNPPOOptimizers, theta: Params, config: HNPPOConfig) -
     return opts.theta.init(theta)
 
 
-def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, config: HNPPOConfig) -> HNPPOState:
+def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, config: HNPPOConfig,
+               transfer: jax.Array | float | None = None) -> HNPPOState:
     """Begin task ``task_id`` (traced or concrete int).
 
     Draws that task's embedding N(0, 1) unless the slot already holds one (e.g. revisiting a task), records
     the targets h(e_t, theta) for every t < task_id, restarts all optimizer states and re-initializes the
-    fresh critic (orthogonal, gain sqrt(2)).
+    fresh critic (orthogonal, gain sqrt(2)). ``transfer`` (``task_start="transfer-gated"`` only, required
+    there): the previous task's network's success on this task (traced scalar); at least
+    ``config.transfer_threshold`` keeps that network, below it resets its output layer.
     """
     if isinstance(task_id, int) and not 0 <= task_id < config.max_tasks:
         raise ValueError(f"start_task: task_id must be in [0, {config.max_tasks}), got {task_id}")
+    gated = config.task_start == "transfer-gated"
+    if gated and transfer is None:
+        raise ValueError("start_task: task_start='transfer-gated' needs the measured transfer "
+                         "(train.make_agent measures it)")
+    if not gated and transfer is not None:
+        raise ValueError(f"start_task: transfer applies only to task_start='transfer-gated', not {config.task_start!r}")
     spec = config.hypernet_spec
     opts = make_optimizers(config)
     task_id = jnp.asarray(task_id, jnp.int32)
@@ -257,11 +286,17 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
     theta = state.theta
-    if config.task_start in ("previous", "previous-output-reset"):
+    if config.task_start != "drawn":
+        if gated:
+            transfer = jnp.where(task_id > 0, jnp.asarray(transfer, jnp.float32), -1.0)
+            reset_output = transfer < config.transfer_threshold
+        else:
+            reset_output = config.task_start == "previous-output-reset"
         theta = _start_at_previous(theta, embeddings, targets, task_id, config,
-                                   key=jax.random.fold_in(critic_key, 1))
+                                   key=jax.random.fold_in(critic_key, 1), reset_output=reset_output)
     critic = None if config.generated_critic else init_critic(critic_key, config.network)
     return state.replace(
+        start_transfer=transfer if gated else state.start_transfer,
         theta=theta,
         embeddings=embeddings,
         embedding_initialized=state.embedding_initialized.at[task_id].set(True),
@@ -275,10 +310,11 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
 
 
 def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array, task_id: jax.Array,
-                       config: HNPPOConfig, key: jax.Array | None = None) -> Params:
+                       config: HNPPOConfig, key: jax.Array | None = None,
+                       reset_output: jax.Array | bool = False) -> Params:
     """The head changed (smallest change) so that task ``task_id`` generates the previous task's recorded
-    network (with ``previous-output-reset``: its actor output layer at PPO's init, drawn from ``key``) while
-    every earlier task keeps its own; unchanged for task 0."""
+    network (with ``reset_output``, a bool or traced flag: its actor output layer at PPO's init, drawn from
+    ``key``) while every earlier task keeps its own; unchanged for task 0."""
     kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
     features = last_hidden(theta, embeddings)
     outputs = features @ kernel + bias
@@ -286,10 +322,10 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     earlier = slots < task_id
     current = slots == task_id
     previous = targets[jnp.maximum(task_id - 1, 0)]
-    if config.task_start == "previous-output-reset":
+    if not (isinstance(reset_output, bool) and not reset_output):
         spec = config.hypernet_spec
         fresh = ppo_init_flat(jax.random.PRNGKey(0) if key is None else key, spec)
-        previous = jnp.where(output_layer_mask(spec), fresh, previous)
+        previous = jnp.where(output_layer_mask(spec) & reset_output, fresh, previous)
     desired = jnp.where(earlier[:, None], targets - outputs, 0.0)
     desired = jnp.where(current[:, None], (previous - outputs[task_id])[None, :], desired)
     d_kernel, d_bias, _ = solve_head_step(features, earlier | current, desired, config.head_ridge)

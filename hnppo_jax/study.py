@@ -148,11 +148,11 @@ def agent_programs(config):
 
     from hnppo_jax import train
 
-    agent = train.make_agent(config)
+    agent = train.make_agent(config, get_env(config.env))
     init = jax.jit(jax.vmap(lambda seed: agent.init(train.init_key(train.seed_key(seed)))))
     keys = jax.jit(jax.vmap(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
                             in_axes=(0, None)))
-    begin = jax.jit(jax.vmap(agent.begin, in_axes=(0, None, 0)))
+    begin = jax.jit(jax.vmap(agent.begin, in_axes=(0, None, 0, None)))
     actor = jax.jit(jax.vmap(lambda s, slot: agent.params(s, slot)[0], in_axes=(0, None)))
     return {"init": init, "keys": keys, "begin": begin, "actor": actor}
 
@@ -279,6 +279,8 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "nonfinite_updates": progress["nonfinite_updates"],
         "nonfinite_resets": progress["nonfinite_resets"],
         "nonfinite_rollbacks": progress["nonfinite_rollbacks"],
+        # transfer-gated starts: per task, each seed's previous-network success at the start (None: not gated)
+        "start_transfer": progress.get("start_transfer", [None] * len(progress["rows"])),
         "wall_time_s": progress["wall_time_s"],
     }
     return results
@@ -418,7 +420,7 @@ def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task):
 
     slot = train.agent_slot(config, pos)
     k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
-    carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent), env_state=reset_envs(k_env, task),
+    carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent, task), env_state=reset_envs(k_env, task),
                             reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
                             key=k_carry, noise=train.noise_init(config, len(seeds_arr)))
     return carry, slot
@@ -469,12 +471,13 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}
     progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
-                "nonfinite_resets": [], "nonfinite_rollbacks": [], "wall_time_s": 0.0, "done_tasks": 0}
+                "nonfinite_resets": [], "nonfinite_rollbacks": [], "start_transfer": [], "wall_time_s": 0.0, "done_tasks": 0}
     found = load_latest_intact(out, agents, progs["actor"](agents, 0), log, record) if resume else None
     if found is not None:
         _, agents, actors, progress = found
         # Checkpoints written before the rollback guard existed had none to count.
         progress.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(progress["done_tasks"])])
+        progress.setdefault("start_transfer", [None] * progress["done_tasks"])
         log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
     progress["study"] = record
     if out is not None:
@@ -495,6 +498,12 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     for pos in range(progress["done_tasks"], len(tasks)):
         task = tasks[pos]
         carry, slot = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
+        transfer = getattr(carry.agent, "start_transfer", None)
+        transfer = None if transfer is None or pos == 0 else np.asarray(transfer).tolist()
+        if transfer is not None:
+            kept = [t >= config.hnppo.transfer_threshold for t in transfer]
+            log(f"[{label}] task {task} start: the previous network's success on it {np.round(transfer, 3).tolist()} "
+                f"(training worlds) -> {['kept' if k else 'output reset' for k in kept]}")
         curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
                  "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds], "train_success": [[] for _ in seeds],
                  "reward": [[] for _ in seeds]}
@@ -573,6 +582,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         progress["nonfinite_updates"].append(nf_updates.tolist())
         progress["nonfinite_resets"].append(nf_resets.tolist())
         progress["nonfinite_rollbacks"].append(rollbacks.tolist())
+        progress["start_transfer"].append(transfer)
         progress["done_tasks"] = pos + 1
         progress["wall_time_s"] = time.time() - t_start
         if out is not None:

@@ -147,7 +147,8 @@ class TrainConfig:
 
 
 class Agent(NamedTuple):
-    """The method-specific pieces, all pure: ``init(key)``, ``begin(state, slot, key)`` (task start),
+    """The method-specific pieces, all pure: ``init(key)``, ``begin(state, slot, key, task_id)`` (task start
+    of env task ``task_id`` in agent slot ``slot``),
     ``params(state, slot) -> (actor, critic)``, ``update(state, batch) -> (state, metrics)``."""
 
     init: Callable
@@ -156,18 +157,33 @@ class Agent(NamedTuple):
     update: Callable
 
 
-def make_agent(config: TrainConfig) -> Agent:
+def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
+    """``env`` is used (built from ``config.env`` when None) only by the transfer-gated HN-PPO start."""
     method = config.method
     if config.is_hn:
         hc = config.hnppo
+        gated = hc.task_start == "transfer-gated" and method != "hnppo-fresh"
+        gate = []  # built at the first trace of begin: the other pieces need no env
+
+        def transfer_success(actor, task_id, key):
+            if not gate:
+                gate.append(evaluate_lib.make_train_world_success(DoorEnv(config.env) if env is None else env,
+                                                                  hc.transfer_worlds))
+            return gate[0](actor, task_id, key)
 
         def init(key):
             return hnppo_init(key, hc)
 
-        def begin(state, slot, key):
+        def begin(state, slot, key, task_id):
             k_init, k_start = jax.random.split(key)
             if method == "hnppo-fresh":
-                return start_task(hnppo_init(k_init, hc), 0, k_start, hc)
+                fresh = hnppo_init(k_init, hc)
+                return start_task(fresh, 0, k_start, hc, transfer=0.0 if hc.task_start == "transfer-gated" else None)
+            if gated:
+                # The network the previous slot generates is the one the kept start would train from.
+                previous_actor, _ = task_params(state, jnp.maximum(slot - 1, 0), hc)
+                transfer = transfer_success(previous_actor, task_id, jax.random.fold_in(k_init, 7))
+                return start_task(state, slot, k_start, hc, transfer=transfer)
             return start_task(state, slot, k_start, hc)
 
         def params(state, slot):
@@ -180,7 +196,7 @@ def make_agent(config: TrainConfig) -> Agent:
     def init(key):
         return ppo_agent_init(key, pc)
 
-    def begin(state, slot, key):
+    def begin(state, slot, key, task_id):
         if method == "ppo":
             return ppo_agent_init(key, pc)
         return ppo_agent_reset_optimizer(state, pc)  # ppo-finetune: keep the networks, restart Adam
@@ -272,11 +288,11 @@ def make_begin_task(config: TrainConfig, env: DoorEnv | None = None) -> Callable
     """``begin_task(agent_state, slot, task_id, key) -> TaskCarry``: agent task start, fresh envs of the
     task, a fresh reward normalizer."""
     reset_envs = make_reset_envs(config, env)
-    agent = make_agent(config)
+    agent = make_agent(config, env)
 
     def begin_task(agent_state, slot, task_id, key):
         k_agent, k_env, k_carry = split_task_key(key)
-        return TaskCarry(agent=agent.begin(agent_state, slot, k_agent), env_state=reset_envs(k_env, task_id),
+        return TaskCarry(agent=agent.begin(agent_state, slot, k_agent, task_id), env_state=reset_envs(k_env, task_id),
                          reward_norm=reward_normalizer_init(config.num_envs), key=k_carry, noise=noise_init(config))
 
     return begin_task
@@ -377,7 +393,7 @@ def make_update(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
     """``update(carry, slot, task_id) -> (carry, metrics)``: one PPO update, the slot's actor and critic
     (:func:`make_agent`'s ``params``) through :func:`make_rollout`, then :func:`make_learn` with a key split
     from the carry's; metrics: ``learn``'s and :func:`rollout_metrics`."""
-    agent = make_agent(config)
+    agent = make_agent(config, env)
     rollout = make_rollout(config, env)
     learn = make_learn(config)
 
@@ -418,7 +434,7 @@ def make_train_task(config: TrainConfig, num_updates: int | None = None, env: Do
         raise ValueError(f"num_updates={num_updates} must be a positive multiple of eval_every={config.eval_every}")
     begin = make_begin_task(config, env)
     chunk = make_train_chunk(config, env)
-    agent = make_agent(config)
+    agent = make_agent(config, env)
     evaluate = evaluate_lib.make_evaluate(config.env, config.eval_worlds, config.eval_seed, env)
 
     def train_task(agent_state, task_id, key, slot=None):
