@@ -23,7 +23,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
     p.add_argument("--after-task", type=int, required=True, help="the checkpoint's task position K")
-    p.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset"), required=True)
+    p.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset", "transfer-gated"),
+                   required=True)
     p.add_argument("--chunks", type=int, default=4)
     p.add_argument("--mean-bound-coef", type=float, default=None,
                    help="replace the study's PPOLossConfig.mean_bound_coef for the probed task")
@@ -58,6 +59,7 @@ def main(argv=None):
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     # The study's own config, rebuilt from its recorded fields, with the task start replaced.
     config = study_lib.config_from_study(study)
+    study_config = config
     hn = dataclasses.replace(config.hnppo, task_start=args.task_start)
     if args.mean_bound_coef is not None:
         try:
@@ -74,8 +76,13 @@ def main(argv=None):
     chunk = study_lib.chunk_program(config.program_key())
     reset_envs = study_lib.reset_program(config.env, config.num_envs)
     evaluate = study_lib.eval_program(config.env, config.eval_worlds, config.eval_seed)
-    agents = progs["init"](seeds_arr)
-    agents, _, _ = study_lib.load_checkpoint(ck, agents, progs["actor"](agents, 0))
+    # Restore into the study's own state structure; only the transfer-gated start carries start_transfer.
+    gated, was_gated = (c.hnppo.task_start == "transfer-gated" for c in (config, study_config))
+    own = progs if gated == was_gated else study_lib.agent_programs(study_config)
+    agents = own["init"](seeds_arr)
+    agents, _, _ = study_lib.load_checkpoint(ck, agents, own["actor"](agents, 0))
+    if gated != was_gated:
+        agents = agents.replace(start_transfer=jnp.full((len(seeds_arr),), -1.0, jnp.float32) if gated else None)
     task = tasks[pos]
     carry, slot = study_lib.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
     curve = []

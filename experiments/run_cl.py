@@ -19,6 +19,10 @@ REM of 0.29; with ``own`` these methods cannot forget by construction).
 
 Outputs in ``--out``: study.json (the study's identity), results.json, curves.csv, curves.png,
 accuracy_matrix.png, checkpoints/.
+
+Scale out (docs/SCALING.md): ``--devices N`` shards the seed axis of every program over N devices; with
+``HNPPO_COORDINATOR`` / ``HNPPO_NUM_PROCESSES`` / ``HNPPO_PROCESS_ID`` set (or ``HNPPO_DISTRIBUTED=1`` under
+SLURM and the like), each process joins one ``jax.distributed`` run, and process 0 writes the files.
 """
 
 from __future__ import annotations
@@ -127,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
                    help="physics: MJX-JAX, or MuJoCo C inside the compiled program; auto = mujoco on CPU, mjx on GPU")
     p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: all cores)")
+    p.add_argument("--devices", type=int, default=1,
+                   help="split the seeds over this many devices (a multiple of it seeds; in a multi-process run, "
+                        "the devices of all processes; docs/SCALING.md). The numbers do not depend on it")
     p.add_argument("--per-task-eval", choices=("own", "current"), default="current",
                    help="ppo/hnppo-fresh: evaluate earlier tasks with the current agent (default) or their own")
     p.add_argument("--compile-cache", default=os.environ.get("HNPPO_JAX_CACHE"),
@@ -281,21 +288,38 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
 
 
 def run(config, args, log=print) -> dict:
-    """The study that ``args`` names (its --out, --resume, --stop-after-task, --per-task-eval)."""
+    """The study that ``args`` names (its --out, --resume, --stop-after-task, --per-task-eval, --devices)."""
+    from hnppo_jax.layout import SeedLayout
     from hnppo_jax.study import run_study
 
     return run_study(config, args.tasks, args.seeds, args.out, resume=args.resume,
                      per_task_eval=args.per_task_eval, stop_after_task=args.stop_after_task,
-                     record=config_record(config, args), label=args.method, log=log)
+                     record=config_record(config, args), label=args.method, log=log,
+                     layout=SeedLayout(args.devices))
 
 
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.devices < 1:
+        parser.error(f"--devices must be >= 1, got {args.devices}")
+    if args.devices > 1 and len(args.seeds) % args.devices:
+        parser.error(f"{len(args.seeds)} seed(s) do not split evenly over --devices {args.devices}; "
+                     f"give a multiple of {args.devices} seeds")
+    from hnppo_jax.layout import initialize_distributed
+
+    try:
+        initialize_distributed()  # before anything starts a JAX backend
+    except ValueError as exc:
+        parser.error(str(exc))
     config = build_config(args, parser)
     record = config_record(config, args)
     _check_out(args.out, record, args.resume, parser)
     import jax
+
+    if args.devices > jax.device_count():
+        parser.error(f"--devices {args.devices}: only {jax.device_count()} {jax.default_backend()} device(s) are "
+                     f"visible (on CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N makes N)")
 
     # The host waits for every chunk anyway: run programs synchronously, one at a time. (The hang once
     # blamed on async dispatch was a batched LAPACK QR deadlocking the 2-thread pool; see

@@ -30,6 +30,8 @@ from typing import Callable
 
 import numpy as np
 
+from hnppo_jax.layout import SeedLayout, is_writer, place, seed_program, to_host
+
 PER_TASK_EVAL = ("current", "own")
 
 
@@ -101,39 +103,38 @@ def get_env(env_config):
     return DoorEnv(env_config)
 
 
-@functools.lru_cache(maxsize=None)
-def chunk_program(program_key):
-    import jax
+# Every program is vmapped over seeds; ``layout`` (hnppo_jax.layout.SeedLayout, None: one device) shards
+# that axis over devices.
 
+
+@functools.lru_cache(maxsize=None)
+def chunk_program(program_key, layout=None):
     from hnppo_jax.train import make_train_chunk
 
-    return jax.jit(jax.vmap(make_train_chunk(program_key, get_env(program_key.env)), in_axes=(0, None, None)))
+    return seed_program(make_train_chunk(program_key, get_env(program_key.env)), (0, None, None), layout)
 
 
 @functools.lru_cache(maxsize=None)
-def reset_program(env_config, num_envs):
-    import jax
-
+def reset_program(env_config, num_envs, layout=None):
     from hnppo_jax.train import TrainConfig, make_reset_envs
 
     cfg = TrainConfig(method="ppo", env=env_config, num_envs=num_envs, rollout_steps=1, minibatches=1,
                       updates_per_task=1, eval_every=1)
-    return jax.jit(jax.vmap(make_reset_envs(cfg, get_env(env_config)), in_axes=(0, None)))
+    return seed_program(make_reset_envs(cfg, get_env(env_config)), (0, None), layout)
 
 
 @functools.lru_cache(maxsize=None)
-def eval_program(env_config, n_worlds, eval_seed, stochastic=False):
-    import jax
-
+def eval_program(env_config, n_worlds, eval_seed, stochastic=False, layout=None):
     from hnppo_jax.evaluate import make_evaluate
 
-    return jax.jit(jax.vmap(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config), stochastic=stochastic),
-                            in_axes=(0, None)))
+    return seed_program(make_evaluate(env_config, n_worlds, eval_seed, get_env(env_config), stochastic=stochastic),
+                        (0, None), layout)
 
 
 @functools.lru_cache(maxsize=None)
 def finite_guard_program():
-    """The jitted :func:`hnppo_jax.guards.keep_finite_per_seed` (one compile per state shape)."""
+    """The jitted :func:`hnppo_jax.guards.keep_finite_per_seed` (one compile per state shape). It has no
+    callback, so jit partitions it along the inputs' seed sharding by itself."""
     import jax
 
     from hnppo_jax.guards import keep_finite_per_seed
@@ -142,19 +143,19 @@ def finite_guard_program():
 
 
 @functools.lru_cache(maxsize=None)
-def agent_programs(config):
-    """Small agent-only programs (no env): init, task start, per-slot actor."""
-    import jax
-
+def agent_programs(config, layout=None):
+    """Small agent-only programs (no env but the transfer gate's): init, task start, per-slot actor, and
+    the per-seed fresh reward normalizers."""
     from hnppo_jax import train
 
     agent = train.make_agent(config, get_env(config.env))
-    init = jax.jit(jax.vmap(lambda seed: agent.init(train.init_key(train.seed_key(seed)))))
-    keys = jax.jit(jax.vmap(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
-                            in_axes=(0, None)))
-    begin = jax.jit(jax.vmap(agent.begin, in_axes=(0, None, 0, None)))
-    actor = jax.jit(jax.vmap(lambda s, slot: agent.params(s, slot)[0], in_axes=(0, None)))
-    return {"init": init, "keys": keys, "begin": begin, "actor": actor}
+    init = seed_program(lambda seed: agent.init(train.init_key(train.seed_key(seed))), (0,), layout)
+    keys = seed_program(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
+                        (0, None), layout)
+    begin = seed_program(agent.begin, (0, None, 0, None), layout)
+    actor = seed_program(lambda s, slot: agent.params(s, slot)[0], (0, None), layout)
+    reward_norm = seed_program(lambda seed: train.reward_normalizer_init(config.num_envs), (0,), layout)
+    return {"init": init, "keys": keys, "begin": begin, "actor": actor, "reward_norm": reward_norm}
 
 
 
@@ -168,12 +169,28 @@ def save_checkpoint(path: Path, agents, actors: dict, progress: dict) -> None:
     import orbax.checkpoint as ocp
     from flax import serialization
 
-    tree = {"agents": serialization.to_state_dict(jax.device_get(agents)),
-            "actors": {str(k): serialization.to_state_dict(jax.device_get(v)) for k, v in actors.items()}}
-    ocp.PyTreeCheckpointer().save(path.absolute(), tree, force=True)
+    tree = {"agents": serialization.to_state_dict(to_host(agents)),
+            "actors": {str(k): serialization.to_state_dict(to_host(v)) for k, v in actors.items()}}
+    if not is_writer():  # every process gathered the same values; process 0 writes them
+        return
+    _checkpointer().save(path.absolute(), tree, force=True)
     tmp = path.with_suffix(".progress.tmp")
     tmp.write_text(json.dumps(progress))
     os.replace(tmp, progress_path(path))
+
+
+def _checkpointer(reader: bool = False):
+    """orbax's PyTree checkpointer; in a multi-process run, one that only this process takes part in (the
+    values are whole numpy arrays on every process: process 0 writes them, each process reads them)."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    if jax.process_count() == 1:
+        return ocp.PyTreeCheckpointer()
+    me = jax.process_index()
+    opts = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
+                                              barrier_sync_key_prefix=f"{'read' if reader else 'write'}{me}")
+    return ocp.Checkpointer(ocp.PyTreeCheckpointHandler(multiprocessing_options=opts), multiprocessing_options=opts)
 
 
 def progress_path(path: Path) -> Path:
@@ -186,7 +203,7 @@ def load_checkpoint(path: Path, agents_template, actor_template):
     import orbax.checkpoint as ocp
     from flax import serialization
 
-    tree = ocp.PyTreeCheckpointer().restore(path.absolute())
+    tree = _checkpointer(reader=True).restore(path.absolute())
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     agents = serialization.from_state_dict(agents_template, tree["agents"])
     actors = {int(k): to_jnp(serialization.from_state_dict(actor_template, v)) for k, v in tree["actors"].items()}
@@ -410,26 +427,25 @@ def _plots(out: Path, method: str, tasks, seeds, progress, R) -> None:
 # --------------------------------------------------------------------------------------------- the study
 
 
-def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task):
+def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: SeedLayout | None = None):
     """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
     fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
-    :func:`reset_program`)."""
-    import jax
-
+    :func:`reset_program`; all built for ``layout``)."""
     from hnppo_jax import train
 
     slot = train.agent_slot(config, pos)
     k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
     carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent, task), env_state=reset_envs(k_env, task),
-                            reward_norm=jax.vmap(lambda _: train.reward_normalizer_init(config.num_envs))(seeds_arr),
-                            key=k_carry, noise=train.noise_init(config, len(seeds_arr)))
+                            reward_norm=progs["reward_norm"](seeds_arr), key=k_carry,
+                            noise=place(train.noise_init(config, len(seeds_arr)), layout))
     return carry, slot
 
 
 
 def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_eval: str = "current",
               stop_after_task: int | None = None, record: dict | None = None, label: str | None = None,
-              log: Callable[[str], None] | None = None, on_progress: Callable[[dict], None] | None = None) -> dict:
+              log: Callable[[str], None] | None = None, on_progress: Callable[[dict], None] | None = None,
+              layout: SeedLayout | None = None) -> dict:
     """Train ``config.method`` through ``tasks`` with every seed of ``seeds`` vmapped; returns the results dict.
 
     ``out`` (a folder): write study.json, a checkpoint after every task, and at the end results.json,
@@ -441,6 +457,9 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     and plots (default ``config.method``). ``log(line)``: human progress lines. ``on_progress(event)``:
     a dict after every chunk (``"kind": "chunk"``: task, position, chunk, env steps, per-seed eval
     success, train success, steps/s) and every task (``"kind": "task"``: its R row per seed).
+    ``layout``: the seed axis split over devices (:class:`hnppo_jax.layout.SeedLayout`; None: one device);
+    the numbers do not depend on it. In a multi-process run every process calls this with the same
+    arguments and process 0 writes the files.
     """
     import jax
     import jax.numpy as jnp
@@ -455,6 +474,9 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         raise ValueError("run_study needs at least one task and one seed")
     if resume and out is None:
         raise ValueError("resume=True needs the study's folder (out)")
+    layout = layout if layout is not None and layout.sharded else None
+    if layout is not None:
+        layout.check(len(seeds))
     out = None if out is None else Path(out)
     label = label or config.method
     log = log or (lambda line: None)
@@ -462,11 +484,14 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     if record is None:
         record = study_record(config, tasks, seeds, per_task_eval, method=label)
     n_seeds = len(seeds)
-    seeds_arr = jnp.asarray(seeds, jnp.uint32)
-    progs = agent_programs(config)
-    chunk = chunk_program(config.program_key())
-    reset_envs = reset_program(config.env, config.num_envs)
-    evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed)
+    seeds_arr = place(jnp.asarray(seeds, jnp.uint32), layout)
+    # On one device, called exactly as every other caller does: the lru caches then share one compile.
+    on = {} if layout is None else {"layout": layout}
+    progs = agent_programs(config, **on)
+    chunk = chunk_program(config.program_key(), **on)
+    reset_envs = reset_program(config.env, config.num_envs, **on)
+    evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)
+    writer = out is not None and is_writer()
 
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}
@@ -475,12 +500,13 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     found = load_latest_intact(out, agents, progs["actor"](agents, 0), log, record) if resume else None
     if found is not None:
         _, agents, actors, progress = found
+        agents, actors = place(agents, layout), place(actors, layout)
         # Checkpoints written before the rollback guard existed had none to count.
         progress.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(progress["done_tasks"])])
         progress.setdefault("start_transfer", [None] * progress["done_tasks"])
         log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
     progress["study"] = record
-    if out is not None:
+    if writer:
         try:
             if resume and out.is_dir():
                 _remove_stale_temporaries(out)
@@ -499,7 +525,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         task = tasks[pos]
         carry, slot = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
         transfer = getattr(carry.agent, "start_transfer", None)
-        transfer = None if transfer is None or pos == 0 else np.asarray(transfer).tolist()
+        transfer = None if transfer is None or pos == 0 else to_host(transfer).tolist()
         if transfer is not None:
             kept = [t >= config.hnppo.transfer_threshold for t in transfer]
             log(f"[{label}] task {task} start: the previous network's success on it {np.round(transfer, 3).tolist()} "
@@ -517,15 +543,15 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
             t0 = time.time()
             carry, m = chunk(carry, slot, task)
             good, ok = keep_finite((carry.agent, carry.reward_norm), good)
-            ok = np.asarray(ok)
+            ok = to_host(ok)
             if not ok.all():
                 carry = carry.replace(agent=good[0], reward_norm=good[1])
                 rollbacks += ~ok
                 log(f"[{label}] task {task} chunk {c + 1}: non-finite learner state in seed(s) "
                     f"{[seeds[i] for i in np.flatnonzero(~ok)]}; restored from before the chunk (nonfinite_rollbacks)")
             actor = progs["actor"](carry.agent, slot)
-            ev = jax.device_get(evaluate(actor, task))
-            m = jax.device_get(m)
+            ev = to_host(evaluate(actor, task))
+            m = to_host(m)
             dt = time.time() - t0
             steps_task += config.eval_every * config.batch_size
             progress["env_steps"] += config.eval_every * config.batch_size
@@ -570,7 +596,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 actor = actors[q]
             else:
                 actor = actors[pos] if fresh else progs["actor"](agents, slot)
-            ev = jax.device_get(evaluate(actor, tq))
+            ev = to_host(evaluate(actor, tq))
             row[:, q] = ev["success"]
             door_row[:, q] = ev["door_angle"]
             dist_row[:, q] = ev["distance"]
@@ -597,7 +623,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         if stop_after_task is not None and pos >= stop_after_task:
             log(f"[{label}] stopping after task position {pos} (--stop-after-task)")
             return {"stopped": True, "progress": progress}
-    if out is None:
+    if not writer:
         results = build_results(record, config, tasks, seeds, progress)
     else:
         try:
@@ -606,7 +632,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
             raise _write_failed(exc, f"the outputs (results.json, curves.csv, plots) in {out}", out) from exc
     log(f"[{label}] done: A {results['metrics']['mean']['accuracy']:.3f} "
         f"REM {results['metrics']['mean']['remembering']:.3f} in {format_time(results['wall_time_s'])}"
-        + (f"; {out}/results.json" if out is not None else ""))
+        + (f"; {out}/results.json" if writer else ""))
     return results
 
 

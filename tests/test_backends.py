@@ -117,3 +117,48 @@ def test_evaluate_scores_any_policy_on_the_same_worlds(cenv):
     a, b = still(actor, 0), still(jax.tree_util.tree_map(lambda x: x + 1.0, actor), 0)
     assert same(a, b)
     assert float(a["distance"]) != float(default["distance"])  # the policy, not the params, acted
+
+
+def test_train_world_success_scores_training_worlds_from_its_key(cenv):
+    """The transfer gate's measure: a still policy opens nothing on any task; the same key gives the same
+    score; a bad world count is refused before anything is built."""
+    from hnppo_jax.evaluate import make_train_world_success
+    from hnppo_jax.networks import NetworkSpec, init_actor
+
+    actor = init_actor(jax.random.PRNGKey(0), NetworkSpec())
+    still = jax.jit(make_train_world_success(cenv, 4, policy=lambda p, obs: jnp.zeros(obs.shape[:-1] + (ACTION_DIM,))),
+                    )
+    for task in (0, 2, 4):
+        assert float(still(actor, task, jax.random.PRNGKey(1))) == 0.0
+    short = DoorEnv(EnvConfig(backend="mujoco", episode_length=4))
+    score = jax.jit(make_train_world_success(short, 2))
+    a, b = score(actor, 0, jax.random.PRNGKey(3)), score(actor, 0, jax.random.PRNGKey(3))
+    assert float(a) == float(b) and 0.0 <= float(a) <= 1.0
+    with pytest.raises(ValueError, match="n_worlds"):
+        make_train_world_success(cenv, 0)
+
+
+def test_sharded_callers_keep_their_worlds_in_their_own_model_copies(monkeypatch):
+    """Two devices' shards call the C backend in turn with different worlds in the same slots: with one
+    model copy per device (``ways``) each world is written once, not at every step, and the steps give the
+    numbers of a single caller."""
+    from door_mjx import cpu_backend
+
+    env = DoorEnv(EnvConfig(backend="mujoco"))
+    env._cpu._ways = 2
+    writes = []
+    real = cpu_backend.scene_lib.apply_world_mujoco
+    monkeypatch.setattr(cpu_backend.scene_lib, "apply_world_mujoco", lambda *a: (writes.append(1), real(*a))[1])
+    reset, step = jax.jit(jax.vmap(env.reset, in_axes=(0, 0, 0))), jax.jit(jax.vmap(env.step))
+    keys = jax.random.split(jax.random.PRNGKey(8), 3)
+    shard_a = reset(keys, jnp.array([0, 2, 4]), jnp.arange(3))
+    shard_b = reset(keys, jnp.array([1, 3, 5]), jnp.arange(3) + 7)
+    act = jnp.full((3, ACTION_DIM), 0.3)
+    a1, b1 = step(shard_a, act), step(shard_b, act)
+    a2, b2 = step(a1, act), step(b1, act)
+    assert len(writes) == 6  # each shard's three worlds, once
+    assert env._cpu.ways == 2
+    single = DoorEnv(EnvConfig(backend="mujoco"))
+    one_step = jax.jit(jax.vmap(single.step))
+    np.testing.assert_array_equal(np.asarray(a2.obs), np.asarray(one_step(one_step(shard_a, act), act).obs))
+    np.testing.assert_array_equal(np.asarray(b2.obs), np.asarray(one_step(one_step(shard_b, act), act).obs))

@@ -17,6 +17,9 @@ from hnppo_jax.metrics import cl_metrics
 
 METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
 SMOKE = ["--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--quiet"]
+# hnppo-fc runs with the transfer-gated start: its gate is then covered end to end at no extra compile
+# (hnppo-fc has its own chunk program either way).
+EXTRA = {"hnppo-fc": ["--task-start", "transfer-gated"]}
 
 
 def _run(out, method, *extra):
@@ -38,7 +41,7 @@ def runs(tmp_path_factory):
     outs = {}
     for m in METHODS:
         outs[m] = root / m
-        _run(outs[m], m)
+        _run(outs[m], m, *EXTRA.get(m, []))
     return root, outs
 
 
@@ -83,13 +86,165 @@ def test_seeds_differ_from_one_compile(runs):
     kinds = {}
     for m in METHODS:
         cfg = run_cl.build_config(run_cl.build_parser().parse_args(
-            ["--method", m, "--out", "x", *SMOKE]), None)
+            ["--method", m, "--out", "x", *SMOKE, *EXTRA.get(m, [])]), None)
         kinds[cfg.program_key()] = study_lib.chunk_program(cfg.program_key())
     assert len(kinds) == 3  # ppo (ppo, ppo-finetune), hnppo (hnppo, hnppo-fresh), hnppo-fc
     for prog in kinds.values():
         assert prog._cache_size() == 1
     cfg = run_cl.build_config(run_cl.build_parser().parse_args(["--method", "ppo", "--out", "x", *SMOKE]), None)
     assert study_lib.eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
+
+
+def test_transfer_gated_start_records_each_seeds_measured_transfer(runs):
+    """The gated study (hnppo-fc here) measures, at task 1's start, task 0's network on task 1's training
+    worlds, and records it per seed; a study with another start records nothing."""
+    _, outs = runs
+    gated = _load(outs["hnppo-fc"])
+    assert gated["config"]["hnppo"]["task_start"] == "transfer-gated"
+    assert gated["start_transfer"][0] is None  # the first task has no previous network
+    second = gated["start_transfer"][1]
+    assert len(second) == 2 and all(0.0 <= t <= 1.0 for t in second)
+    assert _load(outs["hnppo"])["start_transfer"] == [None, None]
+
+
+def test_transfer_gate_keeps_or_resets_on_the_measured_success():
+    """make_agent's gated begin: the recorded transfer is the previous slot's actor's success on the new
+    task's training worlds (the same function, the same key), and the threshold picks between the previous
+    start and the output-reset start exactly."""
+    import jax
+
+    from door_mjx.env import EnvConfig
+    from hnppo_jax import train
+    from hnppo_jax.evaluate import make_train_world_success
+    from hnppo_jax.hnppo import HNPPOConfig, start_task, task_params
+    env_config = EnvConfig(episode_length=8, backend="mujoco")
+    hn = HNPPOConfig(hypernet_hidden=(8,), hnet_init="bias", task_start="transfer-gated", transfer_worlds=3)
+    cfg = train.TrainConfig(method="hnppo", env=env_config, hnppo=hn, num_envs=2, rollout_steps=4, minibatches=1,
+                            updates_per_task=1, eval_every=1)
+    agent = train.make_agent(cfg)
+    state = start_task(agent.init(jax.random.PRNGKey(0)), 0, jax.random.PRNGKey(1), hn, transfer=0.0)
+    key = jax.random.PRNGKey(5)
+    began = jax.jit(agent.begin)(state, 1, key, 2)
+    k_init, k_start = jax.random.split(key)
+    env = study_lib.get_env(env_config)
+    expect = make_train_world_success(env, 3)(task_params(state, 0, hn)[0], 2, jax.random.fold_in(k_init, 7))
+    assert float(began.start_transfer) == float(expect)
+    for transfer, other_start in ((1.0, "previous"), (0.0, "previous-output-reset")):
+        gated = start_task(state, 1, k_start, hn, transfer=transfer)
+        plain = start_task(state, 1, k_start, dataclasses.replace(hn, task_start=other_start))
+        for a, b in zip(jax.tree.leaves(gated.theta), jax.tree.leaves(plain.theta)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_transfer_gate_refuses_bad_settings(capsys):
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, start_task
+    import jax
+
+    for bad in (-0.1, 1.5, True, "0.5"):
+        with pytest.raises(ValueError, match="transfer_threshold"):
+            HNPPOConfig(task_start="transfer-gated", transfer_threshold=bad)
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="transfer_worlds"):
+            HNPPOConfig(transfer_worlds=bad)
+    gated = HNPPOConfig(task_start="transfer-gated", hypernet_hidden=(8,))
+    with pytest.raises(ValueError, match="needs the measured transfer"):
+        start_task(hnppo_init(jax.random.PRNGKey(0), gated), 0, jax.random.PRNGKey(1), gated)
+    plain = HNPPOConfig(task_start="previous", hypernet_hidden=(8,))
+    with pytest.raises(ValueError, match="applies only"):
+        start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain, transfer=1.0)
+    with pytest.raises(SystemExit) as exc:
+        run_cl.main(["--method", "hnppo", "--out", "x", *SMOKE, "--transfer-threshold", "0.3"])
+    assert exc.value.code == 2 and "--task-start transfer-gated" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        run_cl.main(["--method", "hnppo", "--out", "x", *SMOKE, "--task-start", "transfer-gated",
+                     "--transfer-threshold", "2"])
+    assert exc.value.code == 2 and "transfer_threshold" in capsys.readouterr().err
+
+
+def _close(a, b, path="results"):
+    """Two results trees: the same structure and numbers within float32 rounding (XLA may sum a different
+    number of seeds per program in a different order)."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            if k != "wall_time_s":
+                _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float):
+        assert a == pytest.approx(b, rel=1e-5, abs=1e-6), path
+    else:
+        assert a == b, path
+
+
+def _seed_slice(r, seeds):
+    """The per-seed numbers of a results dict, for the seeds at positions ``seeds``."""
+    pick = lambda rows: [rows[s] for s in seeds]  # noqa: E731
+    return {"accuracy_matrix": pick(r["accuracy_matrix"]), "door_angle_matrix": pick(r["door_angle_matrix"]),
+            "distance_matrix": pick(r["distance_matrix"]), "per_seed": pick(r["metrics"]["per_seed"]),
+            "curves": [{k: pick(c[k]) for k in ("success", "door_angle", "distance", "train_success", "reward")}
+                       for c in r["curves"]],
+            "nonfinite_updates": [pick(t) for t in r["nonfinite_updates"]]}
+
+
+def test_seeds_sharded_over_processes_and_devices_give_the_unsharded_numbers(runs, tmp_path):
+    """The fixture's ppo study with seeds 1,2,3,4 sharded over 4 devices: 2 processes (jax.distributed on
+    127.0.0.1, gloo collectives), each with 2 forced CPU devices. Seeds 1 and 2 give the fixture's unsharded
+    2-seed numbers (float32 rounding aside: XLA sums a different number of seeds per program), and the study
+    is written once, whole."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    _, outs = runs
+    ref = _load(outs["ppo"])
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    out = tmp_path / "multi"
+    argv = [sys.executable, "-m", "experiments.run_cl", "--method", "ppo", *SMOKE, "--seeds", "1,2,3,4",
+            "--devices", "4", "--out", str(out)]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "HNPPO_"))}
+    env.update(XLA_FLAGS="--xla_force_host_platform_device_count=2", HNPPO_COORDINATOR=f"127.0.0.1:{port}",
+               HNPPO_NUM_PROCESSES="2")
+    procs = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              env={**env, "HNPPO_PROCESS_ID": str(i)}) for i in range(2)]
+    logs = [p.communicate(timeout=900)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], logs
+    sharded = _load(out)
+    assert sharded["seeds"] == [1, 2, 3, 4] and np.asarray(sharded["accuracy_matrix"]).shape == (4, 2, 2)
+    _close(_seed_slice(ref, [0, 1]), _seed_slice(sharded, [0, 1]))
+    assert _seed_slice(sharded, [2])["distance_matrix"] != _seed_slice(sharded, [0])["distance_matrix"]
+    assert len(list((out / "checkpoints").glob("*.progress.json"))) == 2
+
+
+def test_only_the_writer_process_writes(runs, tmp_path, monkeypatch):
+    """A process other than process 0 runs the whole study and gets its results, but writes no file."""
+    monkeypatch.setattr(study_lib, "is_writer", lambda: False)
+    out = tmp_path / "not-mine"
+    r = _run(out, "ppo")
+    assert not out.exists()
+    assert _numbers(json.loads(json.dumps(r))) == _numbers(_load(runs[1]["ppo"]))
+
+
+def test_devices_refused_before_anything_runs(tmp_path, capsys):
+    from hnppo_jax.layout import SeedLayout
+
+    for argv, message in ((["--devices", "0"], "--devices must be >= 1"),
+                          (["--devices", "3"], "do not split evenly over --devices 3"),
+                          (["--devices", "2"], "device(s) are visible")):
+        with pytest.raises(SystemExit) as exc:
+            run_cl.main(["--method", "ppo", "--out", str(tmp_path / "x"), *SMOKE, *argv])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError, match="SeedLayout.devices"):
+            SeedLayout(bad)
+    with pytest.raises(ValueError, match="device\\(s\\) are visible"):
+        SeedLayout(2).check(2)  # this process sees one CPU device
 
 
 OUTPUT_RULE = ["--update-rule", "output", "--hnet-init", "bias", "--lr", "1e-3", "--max-grad-norm", "0.5",
