@@ -116,6 +116,9 @@ class TrainConfig:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
             raise ValueError(f"hnppo.max_tasks must be >= {NUM_TASKS}")
+        if self.method == "hnppo-fresh" and self.hnppo.task_start == "transfer-gated":
+            raise ValueError("hnppo-fresh starts a new agent at every task: there is no previous network for "
+                             "task_start='transfer-gated' to keep")
         want_generated = self.method != "hnppo-fc"
         if self.is_hn and self.hnppo.generated_critic != want_generated:
             object.__setattr__(self, "hnppo", dataclasses.replace(self.hnppo, generated_critic=want_generated))
@@ -162,7 +165,7 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
     method = config.method
     if config.is_hn:
         hc = config.hnppo
-        gated = hc.task_start == "transfer-gated" and method != "hnppo-fresh"
+        gated = hc.task_start == "transfer-gated"  # TrainConfig refuses it for hnppo-fresh
         gate = []  # built at the first trace of begin: the other pieces need no env
 
         def transfer_success(actor, task_id, key):
@@ -177,8 +180,7 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
         def begin(state, slot, key, task_id):
             k_init, k_start = jax.random.split(key)
             if method == "hnppo-fresh":
-                fresh = hnppo_init(k_init, hc)
-                return start_task(fresh, 0, k_start, hc, transfer=0.0 if hc.task_start == "transfer-gated" else None)
+                return start_task(hnppo_init(k_init, hc), 0, k_start, hc)
             if gated:
                 # The network the previous slot generates is the one the kept start would train from.
                 previous_actor, _ = task_params(state, jnp.maximum(slot - 1, 0), hc)

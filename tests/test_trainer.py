@@ -153,6 +153,9 @@ def test_transfer_gate_refuses_bad_settings(capsys):
     with pytest.raises(ValueError, match="applies only"):
         start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain, transfer=1.0)
     with pytest.raises(SystemExit) as exc:
+        run_cl.main(["--method", "hnppo-fresh", "--out", "x", *SMOKE, "--task-start", "transfer-gated"])
+    assert exc.value.code == 2 and "no previous network" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
         run_cl.main(["--method", "hnppo", "--out", "x", *SMOKE, "--transfer-threshold", "0.3"])
     assert exc.value.code == 2 and "--task-start transfer-gated" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
