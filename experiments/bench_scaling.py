@@ -7,8 +7,10 @@ For each device count a fresh Python process (XLA reads ``--xla_force_host_platf
 start, so on CPU every child sees as many devices as the largest count) runs ``run_study`` on task 0 with
 ``--chunks`` evaluation periods and ``hnppo_jax.layout.SeedLayout(D)``. It reports, per layout, the
 median policy steps/s over the chunks after the first (the first one compiles), the whole wall time, and
-each seed's final evaluation; then ``speedup`` = steps/s(D) / steps/s(first layout), and whether the
-seeds' numbers agree across layouts (float32 rounding aside; the layout must not change them).
+each seed's final evaluation; then ``speedup`` = steps/s(D) / steps/s(first layout), and
+``numbers_agree``: whether those evaluations agree within rel 1e-5 across layouts. A layout changes how
+many seeds each program vmaps, and so the float32 rounding; over many updates that can grow into other
+trajectories (docs/SCALING.md), as changing the seed list does.
 
 On a CPU the forced devices are partitions of the same cores: what this measures there is the cost of
 sharding, not a gain. On a machine with several accelerators the same command measures the gain.
