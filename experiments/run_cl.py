@@ -133,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: all cores)")
     p.add_argument("--devices", type=int, default=1,
                    help="split the seeds over this many devices (a multiple of it seeds; in a multi-process run, "
-                        "the devices of all processes; docs/SCALING.md). The numbers do not depend on it")
+                        "the devices of all processes; docs/SCALING.md). Each seed keeps its keys; the rounding, like a "
+                        "change of the seed list, is the layout's")
     p.add_argument("--per-task-eval", choices=("own", "current"), default="current",
                    help="ppo/hnppo-fresh: evaluate earlier tasks with the current agent (default) or their own")
     p.add_argument("--compile-cache", default=os.environ.get("HNPPO_JAX_CACHE"),

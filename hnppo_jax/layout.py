@@ -6,8 +6,9 @@ over a one-axis ``Mesh`` named ``"seeds"``, each device running the same per-see
 seeds. Inside a shard the MuJoCo C backend's ``pure_callback`` is called once per device with that
 device's envs only (XLA:CPU runs the devices' programs side by side), so both physics engines shard.
 
-A seed's numbers do not depend on the layout: its keys come from its seed value alone
-(:func:`hnppo_jax.train.seed_key`), and the per-seed program is the same.
+A seed's keys come from its seed value alone (:func:`hnppo_jax.train.seed_key`) and the per-seed program is
+the same on every layout; what changes is how many seeds each device's program vmaps, and with it XLA's
+float32 rounding, exactly as when the seed list changes (docs/SCALING.md).
 
 Multi-process (``jax.distributed``): the mesh spans every process's devices; each process passes the same
 host values in, computes its own seeds, and :func:`to_host` gathers the per-seed outputs on every process

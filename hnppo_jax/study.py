@@ -458,7 +458,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     a dict after every chunk (``"kind": "chunk"``: task, position, chunk, env steps, per-seed eval
     success, train success, steps/s) and every task (``"kind": "task"``: its R row per seed).
     ``layout``: the seed axis split over devices (:class:`hnppo_jax.layout.SeedLayout`; None: one device);
-    the numbers do not depend on it. In a multi-process run every process calls this with the same
+    a seed's keys do not depend on it (its float32 rounding does: docs/SCALING.md). In a multi-process run every process calls this with the same
     arguments and process 0 writes the files.
     """
     import jax
