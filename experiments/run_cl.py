@@ -304,10 +304,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.devices < 1:
         parser.error(f"--devices must be >= 1, got {args.devices}")
-    if args.devices > 1 and len(args.seeds) % args.devices:
-        parser.error(f"{len(args.seeds)} seed(s) do not split evenly over --devices {args.devices}; "
-                     f"give a multiple of {args.devices} seeds")
-    from hnppo_jax.layout import initialize_distributed
+    from hnppo_jax.layout import SeedLayout, initialize_distributed
 
     try:
         initialize_distributed()  # before anything starts a JAX backend
@@ -316,11 +313,11 @@ def main(argv=None) -> dict:
     config = build_config(args, parser)
     record = config_record(config, args)
     _check_out(args.out, record, args.resume, parser)
+    try:  # the library's own layout check, here so that a bad layout is a usage error
+        SeedLayout(args.devices).check(len(args.seeds))
+    except ValueError as exc:
+        parser.error(str(exc))
     import jax
-
-    if args.devices > jax.device_count():
-        parser.error(f"--devices {args.devices}: only {jax.device_count()} {jax.default_backend()} device(s) are "
-                     f"visible (on CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N makes N)")
 
     # The host waits for every chunk anyway: run programs synchronously, one at a time. (The hang once
     # blamed on async dispatch was a batched LAPACK QR deadlocking the 2-thread pool; see

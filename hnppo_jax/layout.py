@@ -44,6 +44,9 @@ class SeedLayout:
         """A clear error, before anything is compiled, when the seeds cannot be laid out."""
         import jax
 
+        if n_seeds % self.devices:
+            raise ValueError(f"{n_seeds} seed(s) do not split evenly over --devices {self.devices}; "
+                             f"give a multiple of {self.devices} seeds")
         have = jax.device_count()
         if self.devices > have:
             raise ValueError(f"--devices {self.devices}: only {have} {jax.default_backend()} device(s) are visible "
@@ -51,9 +54,6 @@ class SeedLayout:
         if jax.process_count() > 1 and self.devices != have:
             raise ValueError(f"--devices {self.devices}: a multi-process run shards over every process's devices; "
                              f"give --devices {have}")
-        if n_seeds % self.devices:
-            raise ValueError(f"{n_seeds} seed(s) do not split evenly over {self.devices} devices; "
-                             f"give a multiple of {self.devices} seeds")
 
     def mesh(self):
         import jax
