@@ -27,6 +27,7 @@ always trains slot 0.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Callable, NamedTuple
 
@@ -166,13 +167,11 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
     if config.is_hn:
         hc = config.hnppo
         gated = hc.task_start == "transfer-gated"  # TrainConfig refuses it for hnppo-fresh
-        gate = []  # built at the first trace of begin: the other pieces need no env
 
-        def transfer_success(actor, task_id, key):
-            if not gate:
-                gate.append(evaluate_lib.make_train_world_success(DoorEnv(config.env) if env is None else env,
-                                                                  hc.transfer_worlds))
-            return gate[0](actor, task_id, key)
+        @functools.cache  # built at the first trace of a gated begin: the other pieces need no env
+        def transfer_success():
+            return evaluate_lib.make_train_world_success(DoorEnv(config.env) if env is None else env,
+                                                         hc.transfer_worlds)
 
         def init(key):
             return hnppo_init(key, hc)
@@ -184,7 +183,7 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
             if gated:
                 # The network the previous slot generates is the one the kept start would train from.
                 previous_actor, _ = task_params(state, jnp.maximum(slot - 1, 0), hc)
-                transfer = transfer_success(previous_actor, task_id, jax.random.fold_in(k_init, 7))
+                transfer = transfer_success()(previous_actor, task_id, jax.random.fold_in(k_init, 7))
                 return start_task(state, slot, k_start, hc, transfer=transfer)
             return start_task(state, slot, k_start, hc)
 
