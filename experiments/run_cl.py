@@ -87,6 +87,17 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
+def parse_updates(text: str) -> tuple[int, ...]:
+    """``"144"`` -> (144,); ``"144,144,216,216,216,216"`` -> one per task id."""
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int or six comma-separated ints, got {text!r}") from None
+    if len(values) not in (1, 6):
+        raise argparse.ArgumentTypeError(f"expected one value or six (one per task id 0-5), got {len(values)}")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.run_cl", description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHOD_CHOICES)}")
@@ -96,7 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
     g = p.add_argument_group("overrides (default: the preset's / the method's)")
-    for flag, typ in [("--num-envs", int), ("--rollout-steps", int), ("--updates-per-task", int),
+    g.add_argument("--updates-per-task", type=parse_updates, default=None,
+                   help="PPO updates per task: one int for every task, or one per task id 0-5 (e.g. "
+                        "144,144,216,216,216,216)")
+    g.add_argument("--restart-every", type=int, default=None,
+                   help="stall restart: after every N-th chunk of a task but the last, a seed whose training "
+                        "success over that chunk is below --restart-below begins the task again (0: off, the "
+                        "default; TrainConfig.restart_every)")
+    g.add_argument("--restart-below", type=float, default=None,
+                   help="stall restart: the training success below which a seed restarts (default 0.01)")
+    for flag, typ in [("--num-envs", int), ("--rollout-steps", int),
                       ("--steps-per-task", int), ("--epochs", int), ("--minibatches", int),
                       ("--eval-every", int), ("--eval-worlds", int), ("--episode-length", int),
                       ("--beta", float), ("--lr", float), ("--max-grad-norm", float), ("--clip", float),
@@ -172,7 +192,9 @@ def build_config(args, parser):
         parser.error(f"unknown method {args.method!r}; choose one of {', '.join(METHOD_CHOICES)}")
     if args.preset not in PRESETS:
         parser.error(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
-    for name in ("num_envs", "rollout_steps", "updates_per_task", "steps_per_task", "epochs", "minibatches",
+    if args.updates_per_task is not None and min(args.updates_per_task) <= 0:
+        parser.error(f"--updates-per-task must be positive, got {','.join(map(str, args.updates_per_task))}")
+    for name in ("num_envs", "rollout_steps", "steps_per_task", "epochs", "minibatches",
                  "eval_every", "eval_worlds", "episode_length", "lr", "max_grad_norm", "clip", "gamma",
                  "reward_clip", "embedding_dim"):
         _positive(parser, name.replace("_", "-"), getattr(args, name))
@@ -191,7 +213,7 @@ def build_config(args, parser):
     eval_every = pick(args.eval_every, pre.eval_every)
     ups = pre.updates_per_task
     if args.updates_per_task is not None:
-        ups = (args.updates_per_task,) * len(ups)
+        ups = args.updates_per_task * (len(ups) if len(args.updates_per_task) == 1 else 1)
     elif args.steps_per_task is not None:  # rounded up to whole updates, then to whole eval periods
         n = math.ceil(args.steps_per_task / (num_envs * rollout))
         ups = (math.ceil(n / eval_every) * eval_every,) * len(ups)
@@ -249,7 +271,8 @@ def build_config(args, parser):
             minibatches=pick(args.minibatches, pre.minibatches), eval_every=eval_every,
             eval_worlds=pick(args.eval_worlds, pre.eval_worlds), gamma=pick(args.gamma, 0.99),
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
-            eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0))
+            eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
+            restart_every=pick(args.restart_every, 0), restart_below=pick(args.restart_below, 0.01))
     except ValueError as exc:
         parser.error(str(exc))
     return config

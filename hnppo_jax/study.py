@@ -152,10 +152,13 @@ def agent_programs(config, layout=None):
     init = seed_program(lambda seed: agent.init(train.init_key(train.seed_key(seed))), (0,), layout)
     keys = seed_program(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
                         (0, None), layout)
+    restart_keys = seed_program(lambda seed, task, attempt: train.split_task_key(
+        train.restart_key(train.task_key(train.seed_key(seed), task), attempt)), (0, None, None), layout)
     begin = seed_program(agent.begin, (0, None, 0, None), layout)
     actor = seed_program(lambda s, slot: agent.params(s, slot)[0], (0, None), layout)
     reward_norm = seed_program(lambda seed: train.reward_normalizer_init(config.num_envs), (0,), layout)
-    return {"init": init, "keys": keys, "begin": begin, "actor": actor, "reward_norm": reward_norm}
+    return {"init": init, "keys": keys, "restart_keys": restart_keys, "begin": begin, "actor": actor,
+            "reward_norm": reward_norm}
 
 
 
@@ -298,6 +301,8 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "nonfinite_rollbacks": progress["nonfinite_rollbacks"],
         # transfer-gated starts: per task, each seed's previous-network success at the start (None: not gated)
         "start_transfer": progress.get("start_transfer", [None] * len(progress["rows"])),
+        # stall restarts (TrainConfig.restart_every): per task, per seed, the chunks after which it began again
+        "restarts": progress.get("restarts", [[[] for _ in seeds] for _ in progress["rows"]]),
         "wall_time_s": progress["wall_time_s"],
     }
     return results
@@ -427,14 +432,37 @@ def _plots(out: Path, method: str, tasks, seeds, progress, R) -> None:
 # --------------------------------------------------------------------------------------------- the study
 
 
-def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: SeedLayout | None = None):
+@functools.lru_cache(maxsize=None)
+def _select_seeds_program():
+    import jax
+    import jax.numpy as jnp
+
+    def select(chosen, on_true, on_false):
+        return jax.tree_util.tree_map(
+            lambda a, b: jnp.where(chosen.reshape(chosen.shape + (1,) * (a.ndim - 1)), a, b), on_true, on_false)
+
+    return jax.jit(select)
+
+
+def select_seeds(chosen, on_true, on_false):
+    """Per seed (the leading axis of every leaf): ``on_true``'s slice where ``chosen`` [seeds] holds, else
+    ``on_false``'s."""
+    return _select_seeds_program()(chosen, on_true, on_false)
+
+
+def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: SeedLayout | None = None,
+               attempt: int = 0):
     """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
     fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
-    :func:`reset_program`; all built for ``layout``)."""
+    :func:`reset_program`; all built for ``layout``). ``attempt`` > 0: the keys of that stall restart
+    (``TrainConfig.restart_every``)."""
     from hnppo_jax import train
 
     slot = train.agent_slot(config, pos)
-    k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
+    if attempt == 0:
+        k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
+    else:
+        k_agent, k_env, k_carry = progs["restart_keys"](seeds_arr, task, attempt)
     carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent, task), env_state=reset_envs(k_env, task),
                             reward_norm=progs["reward_norm"](seeds_arr), key=k_carry,
                             noise=place(train.noise_init(config, len(seeds_arr)), layout))
@@ -487,7 +515,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     seeds_arr = place(jnp.asarray(seeds, jnp.uint32), layout)
     # On one device, called exactly as every other caller does: the lru caches then share one compile.
     on = {} if layout is None else {"layout": layout}
-    progs = agent_programs(config, **on)
+    # The stall-restart settings shape no program: every study shares the compiled agent programs.
+    progs = agent_programs(dataclasses.replace(config, restart_every=0, restart_below=0.01), **on)
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
     evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)
@@ -496,7 +525,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}
     progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
-                "nonfinite_resets": [], "nonfinite_rollbacks": [], "start_transfer": [], "wall_time_s": 0.0, "done_tasks": 0}
+                "nonfinite_resets": [], "nonfinite_rollbacks": [], "start_transfer": [], "restarts": [], "wall_time_s": 0.0, "done_tasks": 0}
     found = load_latest_intact(out, agents, progs["actor"](agents, 0), log, record) if resume else None
     if found is not None:
         _, agents, actors, progress = found
@@ -504,6 +533,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         # Checkpoints written before the rollback guard existed had none to count.
         progress.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(progress["done_tasks"])])
         progress.setdefault("start_transfer", [None] * progress["done_tasks"])
+        progress.setdefault("restarts", [[[] for _ in seeds] for _ in range(progress["done_tasks"])])
         log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
     progress["study"] = record
     if writer:
@@ -539,6 +569,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
         steps_task = 0
         n_chunks = config.chunks(task)
+        restarts: list[list[int]] = [[] for _ in seeds]  # per seed, the chunks after which it restarted
         for c in range(n_chunks):
             t0 = time.time()
             carry, m = chunk(carry, slot, task)
@@ -577,6 +608,19 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 f"steps {progress['env_steps']}/{total_steps} per seed | {n_seeds * config.eval_every * config.batch_size / dt:.0f} "
                 f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
                 f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - t_start)} eta {eta}")
+            if config.restart_every and (c + 1) % config.restart_every == 0 and c + 1 < n_chunks:
+                stalled = np.asarray([curve["train_success"][s][-1] < config.restart_below for s in range(n_seeds)])
+                if stalled.any():
+                    attempt = (c + 1) // config.restart_every
+                    again, _ = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, attempt=attempt)
+                    chosen = place(jnp.asarray(stalled), layout)
+                    carry = select_seeds(chosen, again, carry)
+                    good = select_seeds(chosen, (again.agent, again.reward_norm), good)
+                    for s in np.flatnonzero(stalled):
+                        restarts[s].append(c + 1)
+                    log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} in "
+                        f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
+                        f"(stall restart {attempt})")
         agents = carry.agent
         if fresh:
             actors[pos] = progs["actor"](agents, slot)
@@ -609,6 +653,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         progress["nonfinite_resets"].append(nf_resets.tolist())
         progress["nonfinite_rollbacks"].append(rollbacks.tolist())
         progress["start_transfer"].append(transfer)
+        progress["restarts"].append(restarts)
         progress["done_tasks"] = pos + 1
         progress["wall_time_s"] = time.time() - t_start
         if out is not None:

@@ -67,6 +67,16 @@ class TrainConfig:
     about (1 + rho) / (1 - rho) steps. Temporally correlated action noise (Ornstein-Uhlenbeck in DDPG,
     Lillicrap et al. 2016; coloured noise, Eberhard et al. ICLR 2023; gSDE in PPO, Raffin et al. CoRL 2021)
     is the usual answer to tasks that need one direction sustained, as the lever doors do.
+
+    ``restart_every`` (chunks; 0: off, the reference) and ``restart_below``: the stall restart, a named
+    extension. After every ``restart_every``-th chunk of a task but the last, each seed whose training
+    success over that chunk is below ``restart_below`` begins the task again from the state it started the
+    task with (the method's own task start, drawn with a new key: a new embedding or fresh agent, new envs),
+    and the task's budget goes on counting. Why: a lever door is found by a seed or never (every method's
+    success curve jumps from 0 to ~1 within 0.4M steps, at a time spread over the whole budget), and an
+    attempt that has not found it by mid-task rarely does later (docs/RESULTS.md, the restart study), so a
+    second draw of the start is worth more than the rest of a stalled attempt. The decision reads only the
+    training rollouts (never the held-out evaluation).
     """
 
     method: str = "hnppo"
@@ -85,6 +95,8 @@ class TrainConfig:
     reward_clip: float = 10.0
     eval_seed: int = 0
     noise_correlation: float = 0.0
+    restart_every: int = 0
+    restart_below: float = 0.01
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -113,6 +125,11 @@ class TrainConfig:
         if isinstance(self.noise_correlation, bool) or not (
                 isinstance(self.noise_correlation, (int, float)) and 0.0 <= self.noise_correlation < 1.0):
             raise ValueError(f"noise_correlation must be in [0, 1), got {self.noise_correlation!r}")
+        if isinstance(self.restart_every, bool) or not isinstance(self.restart_every, int) or self.restart_every < 0:
+            raise ValueError(f"restart_every must be an int >= 0 (chunks; 0: no stall restart), got {self.restart_every!r}")
+        if isinstance(self.restart_below, bool) or not (
+                isinstance(self.restart_below, (int, float)) and 0.0 <= self.restart_below <= 1.0):
+            raise ValueError(f"restart_below must be a training success rate in [0, 1], got {self.restart_below!r}")
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
@@ -144,6 +161,7 @@ class TrainConfig:
         kind = "hnppo-fc" if self.method == "hnppo-fc" else ("hnppo" if self.is_hn else "ppo")
         return dataclasses.replace(
             self, method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1, eval_seed=0,
+            restart_every=0, restart_below=0.01,
             hnppo=self.hnppo if self.is_hn else HNPPOConfig(), ppo=PPOAgentConfig() if self.is_hn else self.ppo)
 
 
@@ -289,6 +307,11 @@ def make_reset_envs(config: TrainConfig, env: DoorEnv | None = None) -> Callable
         return jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, config.num_envs), task_id)
 
     return reset_envs
+
+
+def restart_key(key: jax.Array, attempt) -> jax.Array:
+    """The key of a (seed, task)'s ``attempt``-th stall restart (attempt >= 1) from its task key."""
+    return jax.random.fold_in(key, 3_000 + attempt)
 
 
 def split_task_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
