@@ -301,6 +301,11 @@ BAD = [
     (["--updates-per-task", "3", "--eval-every", "2"], "multiples of eval_every"),
     (["--noise-correlation", "1.0"], "noise_correlation must be in [0, 1)"),
     (["--noise-correlation", "nan"], "noise_correlation must be in [0, 1)"),
+    (["--restart-every", "-1"], "restart_every must be an int >= 0"),
+    (["--restart-below", "1.5"], "restart_below must be a training success rate in [0, 1]"),
+    (["--updates-per-task", "2,2"], "expected one value or six"),
+    (["--updates-per-task", "2,2,x,2,2,2"], "expected an int or six comma-separated ints"),
+    (["--updates-per-task", "2,2,2,2,2,0"], "--updates-per-task must be positive"),
 ]
 
 
@@ -945,3 +950,42 @@ def test_kill_resume_classifies_where_a_kill_landed_and_refuses_bad_input(tmp_pa
             kill_resume.main(argv)
         assert exc.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "k").exists()
+
+
+def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_stalls(runs, tmp_path):
+    """--restart-every: below the threshold a seed begins the task again with new keys (the first chunk's
+    numbers are the plain study's, the second chunk's are a new attempt's); a threshold nothing is below
+    changes no number. Per-task budgets come from one --updates-per-task value per task id."""
+    _, outs = runs
+    plain = _load(outs["hnppo"])
+    never = tmp_path / "never"
+    _run(never, "hnppo", "--restart-every", "1", "--restart-below", "0")
+    never = _load(never)
+    assert never["config"]["restart_every"] == 1 and never["restarts"] == [[[], []], [[], []]]
+    for k in ("accuracy_matrix", "curves", "metrics", "env_steps"):
+        assert never[k] == plain[k], k
+    always = tmp_path / "always"
+    _run(always, "hnppo", "--restart-every", "1", "--restart-below", "1")
+    always = _load(always)
+    assert always["restarts"] == [[[1], [1]], [[1], [1]]]  # after chunk 1 of 2, both seeds, both tasks
+    assert plain["restarts"] == [[[], []], [[], []]]
+    first, restarted = always["curves"][0], plain["curves"][0]
+    for s in range(2):
+        assert first["reward"][s][0] == restarted["reward"][s][0]
+    assert any(first["reward"][s][1] != restarted["reward"][s][1] for s in range(2))
+    assert always["env_steps"] == plain["env_steps"]  # a restart spends the task's own budget
+    budgets = tmp_path / "budgets"
+    _run(budgets, "ppo", "--updates-per-task", "2,4,2,2,2,2")
+    got = _load(budgets)
+    assert got["env_steps_per_task"] == [2 * 64, 4 * 64] and len(got["curves"][1]["env_steps"]) == 4
+
+
+def test_select_seeds_takes_each_seeds_slice_from_the_chosen_tree():
+    import jax.numpy as jnp
+
+    a = {"w": jnp.arange(6.0).reshape(3, 2), "n": None, "k": jnp.array([1, 2, 3], jnp.uint32)}
+    b = {"w": -jnp.arange(6.0).reshape(3, 2), "n": None, "k": jnp.array([7, 8, 9], jnp.uint32)}
+    got = study_lib.select_seeds(jnp.array([True, False, True]), a, b)
+    np.testing.assert_array_equal(got["w"], [[0, 1], [-2, -3], [4, 5]])
+    np.testing.assert_array_equal(got["k"], [1, 8, 3])
+    assert got["n"] is None
