@@ -1,0 +1,101 @@
+"""When does a seed find a door? Discovery times and the per-window hazard, from run folders' curves.
+
+    python -m experiments.discovery docs/runs/hnppo-0-5-3s docs/runs/hnppo-gated01-0-5-3s ... [--tasks 2-5]
+        [--level 0.5] [--window 6] [--out FILE]
+
+An *attempt* is one seed's training on one task from one start: the whole task, or, in a study with stall
+restarts (``results.json["restarts"]``), the chunks between two restarts. An attempt is *found* at the first
+chunk (counted from the attempt's own start) whose held-out success reaches ``--level``; one found at its
+first chunk is counted as a *transfer* (the start already opened the door) and left out of the hazard. The
+hazard of a window of ``--window`` chunks is the fraction of the attempts not found before it, and long
+enough to reach it, that are found inside it. Why: the stall restart (``TrainConfig.restart_every``) pays
+only if an attempt that has not found the door by mid-task finds it less often afterwards than a new
+attempt does in its first chunks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from experiments.report import load_run
+
+
+def parse_tasks(text: str) -> tuple[int, ...]:
+    if "-" in text:
+        lo, hi = text.split("-")
+        return tuple(range(int(lo), int(hi) + 1))
+    return tuple(int(t) for t in text.split(","))
+
+
+def attempts(results: dict, tasks: tuple[int, ...], level: float = 0.5) -> list[dict]:
+    """Every attempt of every seed on the listed tasks: ``{"seed", "task", "attempt", "chunks", "found"}``,
+    ``found`` the 1-based chunk of the attempt where success first reached ``level`` (None: never)."""
+    out = []
+    restarts = results.get("restarts") or [[[] for _ in results["seeds"]] for _ in results["curves"]]
+    for pos, curve in enumerate(results["curves"]):
+        if curve["task"] not in tasks:
+            continue
+        for s, seed in enumerate(results["seeds"]):
+            success = curve["success"][s]
+            cuts = [0] + list(restarts[pos][s]) + [len(success)]
+            for a, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
+                hits = [i + 1 for i, v in enumerate(success[lo:hi]) if v >= level]
+                out.append({"seed": seed, "task": curve["task"], "attempt": a, "chunks": hi - lo,
+                            "found": hits[0] if hits else None})
+    return out
+
+
+def hazard(items: list[dict], window: int) -> list[dict]:
+    """Per window of chunks (after the transfers): attempts at risk, found in it, and their ratio."""
+    trials = [a for a in items if a["found"] != 1]
+    longest = max((a["chunks"] for a in trials), default=0)
+    rows = []
+    for lo in range(1, longest + 1, window):
+        hi = lo + window - 1
+        at_risk = [a for a in trials if a["chunks"] >= hi and (a["found"] is None or a["found"] >= lo)]
+        found = [a for a in at_risk if a["found"] is not None and a["found"] <= hi]
+        if not at_risk:
+            continue
+        rows.append({"chunks": f"{lo}-{hi}", "at_risk": len(at_risk), "found": len(found),
+                     "hazard": len(found) / len(at_risk)})
+    return rows
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m experiments.discovery", description=__doc__.split("\n")[0])
+    p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--tasks", type=parse_tasks, default=(2, 3, 4, 5), help="task ids, '2-5' or '2,3' (default 2-5)")
+    p.add_argument("--level", type=float, default=0.5, help="the held-out success that counts as found")
+    p.add_argument("--window", type=int, default=6, help="chunks per hazard window")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    args = p.parse_args(argv)
+    if not 0.0 < args.level <= 1.0:
+        p.error(f"--level must be in (0, 1], got {args.level}")
+    if args.window < 1:
+        p.error(f"--window must be >= 1, got {args.window}")
+    items = []
+    for folder in args.runs:
+        r = load_run(folder)
+        for a in attempts(r, args.tasks, args.level):
+            items.append({"run": folder.name, "method": r["label"], **a})
+    rows = hazard(items, args.window)
+    transfers = sum(a["found"] == 1 for a in items)
+    found = sum(a["found"] not in (None, 1) for a in items)
+    print(f"{len(items)} attempts on tasks {list(args.tasks)} in {len(args.runs)} runs: {transfers} transfers "
+          f"(found at chunk 1), {found} found later, {len(items) - transfers - found} never")
+    print("| chunks | at risk | found | hazard |\n|---|---|---|---|")
+    for row in rows:
+        print(f"| {row['chunks']} | {row['at_risk']} | {row['found']} | {row['hazard']:.2f} |")
+    summary = {"tasks": list(args.tasks), "level": args.level, "window": args.window, "attempts": items,
+               "transfers": transfers, "found_later": found, "hazard": rows}
+    if args.out is not None:
+        args.out.write_text(json.dumps(summary, indent=1))
+    print(json.dumps({k: v for k, v in summary.items() if k != "attempts"}))
+    return summary
+
+
+if __name__ == "__main__":
+    sys.exit(None if main() else 1)
