@@ -529,18 +529,26 @@ def _synthetic_minibatch(config, key):
                     advantages=jax.random.normal(ks[4], (n,)), returns=jax.random.normal(ks[5], (n,)))
 
 
-def _time_calls(fn, args, repeats, calls=10):
-    """Median over ``repeats`` of the mean time of ``calls`` back-to-back calls (each call's output feeds
-    the next as its first argument, as the trainer's scan does)."""
-    _block(fn(*args))  # compile
+def _time_scanned_steps(step, args, repeats, steps=16):
+    """Median over ``repeats`` of one step's time when ``steps`` of them run in a ``lax.scan`` (as the
+    trainer's epochs x minibatches do), the state donated to the call. Why not back-to-back jitted calls:
+    without donation each call copies every state buffer it passes through (for HN-PPO the whole 29 MB
+    hypernetwork, though a step leaves it untouched), which the trainer's scan never does."""
+    import jax
+
+    def run(state, *rest):
+        return jax.lax.scan(lambda c, _: (step(c, *rest)[0], None), state, None, length=steps)[0]
+
+    scanned = jax.jit(run, donate_argnums=0)
+    state = jax.tree_util.tree_map(lambda x: x.copy(), args[0])  # the caller's state stays valid
+    state = scanned(state, *args[1:])
+    _block(state)  # compile
     times = []
     for _ in range(repeats):
-        state = args[0]
         t0 = time.perf_counter()
-        for _ in range(calls):
-            state, m = fn(state, *args[1:])
-        _block((state, m))
-        times.append((time.perf_counter() - t0) / calls)
+        state = scanned(state, *args[1:])
+        _block(state)
+        times.append((time.perf_counter() - t0) / steps)
     return _median(times)
 
 
@@ -562,8 +570,7 @@ def phase_step(config, peer_config, study_res, repeats, log):
     batch = _synthetic_minibatch(config, jax.random.PRNGKey(0))
     agent = train.make_agent(config)
     working = jax.jit(agent.open)(state)
-    step = jax.jit(agent.update)
-    step_s = _time_calls(step, (working, batch), repeats)
+    step_s = _time_scanned_steps(agent.update, (working, batch), repeats)
     traffic = step_traffic_bytes(agent.update, working, batch)
     gbps = machine_copy_gbps()
     floor_s = traffic["passes"] / (gbps * 1e9)
@@ -573,12 +580,12 @@ def phase_step(config, peer_config, study_res, repeats, log):
            "update_step_floor_ms": floor_s * 1e3, "update_step_over_floor": step_s / floor_s,
            "update_step_over_fused_floor": step_s / fused_floor_s, "update_step_ms_head_per_step": None}
     if config.is_hn and config.hnppo.update_rule == "output":
-        res["update_step_ms_head_per_step"] = 1e3 * _time_calls(jax.jit(make_update_step(config.hnppo)),
-                                                                (state, batch), repeats)
+        res["update_step_ms_head_per_step"] = 1e3 * _time_scanned_steps(make_update_step(config.hnppo),
+                                                                        (state, batch), repeats)
     ppo_agent = train.make_agent(peer_config)
     ppo_state = jax.jit(ppo_agent.init)(jax.random.PRNGKey(0))
-    res["ppo_update_step_ms"] = 1e3 * _time_calls(jax.jit(ppo_agent.update), (ppo_agent.open(ppo_state), batch),
-                                                  repeats)
+    res["ppo_update_step_ms"] = 1e3 * _time_scanned_steps(ppo_agent.update, (ppo_agent.open(ppo_state), batch),
+                                                          repeats)
     res["update_step_over_ppo"] = res["update_step_ms"] / res["ppo_update_step_ms"]
     log(f"  minibatch step {res['update_step_ms']:.2f} ms; its passes move {traffic['passes'] / 1e6:.2f} MB "
         f"(inputs read and outputs written once: {traffic['total'] / 1e6:.2f} MB); copy bandwidth {gbps:.1f} GB/s; "

@@ -441,7 +441,8 @@ class HeadSession:
 
     agent: HNPPOState        # theta as at open; the optimizer states, critic and counters as now
     aug: jax.Array           # [S, H+1] active slots' [features, 1] (zero rows elsewhere)
-    moves: jax.Array         # [S, S] full [features, 1] @ aug^T: a coefficient's effect on every slot
+    maps: jax.Array          # [3S, S] from a step's desired output changes [S, n] to its coef, every
+    #                          slot's output change and the active slots' achieved change (see open)
     outputs: jax.Array       # [S, n_outputs] every slot's generated vector now
     coef: jax.Array          # [S, n_outputs] accumulated: head now = head at open + aug^T coef
 
@@ -476,9 +477,17 @@ def make_head_session(config: HNPPOConfig, loss_fn: LossFn | None = None) -> tup
         kernel, bias = state.theta["head"]["kernel"], state.theta["head"]["bias"]
         features = last_hidden(state.theta, state.embeddings)  # [S, H], fixed under this rule
         earlier, current = slots_of(state)
-        aug = augmented_features(features, earlier | current)
+        active = earlier | current
+        aug = augmented_features(features, active)
         full = augmented_features(features, jnp.ones_like(current))
-        return HeadSession(agent=state, aug=aug, moves=full @ aug.T, outputs=features @ kernel + bias,
+        # The features are fixed for the whole session, so the head solve is a fixed linear map of a step's
+        # desired changes: coef = G^-1 diag(active) desired (head_coefficients' arithmetic, with the Gram
+        # matrix factored once here instead of at every step). Its effect on every slot and the change the
+        # active slots get are fixed maps too; a step is then one [3S, S] @ [S, n] product.
+        eye = jnp.eye(aug.shape[0], dtype=aug.dtype)
+        to_coef, gram = head_coefficients(aug, active, eye, config.head_ridge)
+        maps = jnp.concatenate([to_coef, (full @ aug.T) @ to_coef, gram @ to_coef], axis=0)
+        return HeadSession(agent=state, aug=aug, maps=maps, outputs=features @ kernel + bias,
                            coef=jnp.zeros_like(state.targets))
 
     def step(session: HeadSession, batch: Any) -> tuple[HeadSession, dict]:
@@ -494,9 +503,10 @@ def make_head_session(config: HNPPOConfig, loss_fn: LossFn | None = None) -> tup
         u, theta_opt_state = opts.theta.update(g_out, state.theta_opt_state, out)
         desired = jnp.where(earlier[:, None], state.targets - session.outputs, 0.0)
         desired = jnp.where(current[:, None], u[None, :], desired)
-        coef, gram = head_coefficients(session.aug, earlier | current, desired, config.head_ridge)
-        achieved = gram @ coef
-        residual = jnp.where(earlier[:, None], state.targets - (session.outputs + achieved), 0.0)
+        n_slots = desired.shape[0]
+        mapped = session.maps @ desired
+        coef, moved, achieved = mapped[:n_slots], mapped[n_slots:2 * n_slots], mapped[2 * n_slots:]
+        residual = jnp.where(earlier[:, None], desired - achieved, 0.0)
         n_tasks = jnp.maximum(state.task_id.astype(jnp.float32), 1.0)
         reg_loss = config.beta * jnp.sum(residual * residual) / n_tasks
         restore_norm = jnp.sqrt(jnp.sum(jnp.where(earlier[:, None], desired, 0.0) ** 2))
@@ -509,7 +519,7 @@ def make_head_session(config: HNPPOConfig, loss_fn: LossFn | None = None) -> tup
         finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
                   & jnp.isfinite(restore_norm))
         # Only the small, moving parts are selected by the guard: theta is not touched until close.
-        stepped = (session.outputs + session.moves @ coef, session.coef + coef, theta_opt_state, critic,
+        stepped = (session.outputs + moved, session.coef + coef, theta_opt_state, critic,
                    critic_opt_state)
         kept = (session.outputs, session.coef, state.theta_opt_state, state.critic, state.critic_opt_state)
         outputs, coef_sum, theta_opt_state, critic, critic_opt_state = tree_select(finite, stepped, kept)
