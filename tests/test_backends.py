@@ -58,7 +58,7 @@ def test_shapes_determinism_and_nested_vmap(cenv, cbatched):
     keys = jax.random.split(jax.random.PRNGKey(0), 6)
     s = reset(keys, ALL_TASKS, jnp.arange(6))
     assert isinstance(s.data, CpuPhysics) and s.obs.shape == (6, 15)
-    a = jnp.full((6, ACTION_DIM), -0.5)
+    a = jnp.full((6, ACTION_DIM), -0.5, jnp.float32)
     s1, s2 = step(s, a), step(s, a)
     np.testing.assert_array_equal(np.asarray(s1.obs), np.asarray(s2.obs))
     assert np.all(np.isfinite(np.asarray(s1.reward)))
@@ -153,7 +153,7 @@ def test_sharded_callers_keep_their_worlds_in_their_own_model_copies(monkeypatch
     keys = jax.random.split(jax.random.PRNGKey(8), 3)
     shard_a = reset(keys, jnp.array([0, 2, 4]), jnp.arange(3))
     shard_b = reset(keys, jnp.array([1, 3, 5]), jnp.arange(3) + 7)
-    act = jnp.full((3, ACTION_DIM), 0.3)
+    act = jnp.full((3, ACTION_DIM), 0.3, jnp.float32)
     a1, b1 = step(shard_a, act), step(shard_b, act)
     a2, b2 = step(a1, act), step(b1, act)
     assert len(writes) == 6  # each shard's three worlds, once

@@ -34,17 +34,20 @@ def batched(env):
 
 @pytest.fixture(scope="module")
 def scripted_runs(env):
-    """Scripted episodes on 2 eval worlds of each task, pressing the lever (first half) or not (second)."""
-    n = 2
+    """Scripted episodes on one eval world of each task, pressing the lever (first half) or not (second).
+    One world per task: every MJX episode costs seconds on CPU, and the scripted opener's every-world check
+    is `experiments.scripted_open --worlds 100` (README)."""
+    n = 1
+    m = 6 * n  # episodes per half
     task_ids = jnp.tile(jnp.repeat(ALL_TASKS, n), 2)
     idx = worlds.eval_world_index(jnp.tile(jnp.arange(n), 12))
-    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(7), 6 * n), (2, 1))
-    press = jnp.arange(24) < 12
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(7), m), (2, 1))
+    press = jnp.arange(2 * m) < m
     run = jax.jit(jax.vmap(lambda k, t, i, p: scripted.scripted_episode(env, k, t, i, p)))
     state, trace = run(keys, task_ids, idx, press)
     half = lambda tree, sl: jax.tree.map(lambda x: x[sl], tree)  # noqa: E731
-    out = {True: half((state, trace), slice(0, 12)), False: half((state, trace), slice(12, 24))}
-    return np.asarray(task_ids[:12]), np.asarray(keys[:12]), np.asarray(idx[:12]), out
+    out = {True: half((state, trace), slice(0, m)), False: half((state, trace), slice(m, 2 * m))}
+    return np.asarray(task_ids[:m]), np.asarray(keys[:m]), np.asarray(idx[:m]), out
 
 
 def test_contact_slots_small(env):
@@ -77,7 +80,9 @@ def test_determinism(env, batched):
         s = reset(keys, ALL_TASKS, jnp.arange(6) + 10)
         out = []
         for i in range(3):
-            s = step(s, jnp.full((6, ACTION_DIM), 0.3 * (i + 1)))
+            # float32, not a weakly typed Python float: the step program the test above compiled (a weak
+            # dtype is another signature, and an MJX step costs ~40 s to compile on CPU)
+            s = step(s, jnp.full((6, ACTION_DIM), 0.3 * (i + 1), jnp.float32))
             out.append(np.asarray(s.obs))
         return np.stack(out)
 
@@ -86,8 +91,9 @@ def test_determinism(env, batched):
 
 def test_worlds_in_ranges_and_deterministic():
     r = worlds.WorldRanges()
+    sample = jax.jit(lambda t, i: worlds.sample_worlds(t, i, 0))  # the task is data: one compile for six
     for task in range(6):
-        w = jax.jit(lambda i, t=task: worlds.sample_worlds(t, i, 0))(jnp.arange(3000))
+        w = sample(jnp.asarray(task), jnp.arange(3000))
         for name in ("door_height", "door_thickness", "door_stiffness", "door_damping", "lever_stiffness",
                      "lever_damping", "lever_range", "knob_friction", "knob_shift_z", "grip_radius",
                      "stem_length", "stem_radius"):
@@ -117,9 +123,9 @@ def test_world_fields_same_for_mjx_and_mujoco(env):
 
 
 def test_random_actions_stay_finite(cpu_env):
-    """256 envs x 1000 policy steps of random actions (with auto-reset through episodes) on the MuJoCo C
-    backend, which CPU training runs; the MJX scene's own check is the next test."""
-    env, b, chunks = cpu_env, 256, 10
+    """256 envs x 400 policy steps of random actions (with auto-reset through three episodes) on the MuJoCo
+    C backend, which CPU training runs; the MJX scene's own check is the next test."""
+    env, b, chunks = cpu_env, 256, 4
     task_ids = jnp.arange(b) % 6
 
     @jax.jit
@@ -194,7 +200,7 @@ def test_latch_holds_lever_doors_shut(scripted_runs):
 
 
 def test_fidelity_fast_timestep_against_1ms(scripted_runs):
-    """The scripted controls of 10 ms x 8 episodes, replayed at 1 ms x 80: same outcome, close angles."""
+    """The scripted controls at 10 ms x 8 per policy step, replayed at 1 ms x 80: same outcome, close angles."""
     task_ids, keys, idx, out = scripted_runs
     state, trace = out[True]
     fine = DoorEnv(EnvConfig(physics=scene.PhysicsConfig(timestep=0.001, substeps=80), backend="mjx"))

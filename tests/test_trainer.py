@@ -464,12 +464,14 @@ def test_correlated_exploration_noise():
     base = train.TrainConfig(method="ppo", env=EnvConfig(episode_length=16, backend="mujoco"), num_envs=8,
                              rollout_steps=64, updates_per_task=1, epochs=1, minibatches=1, eval_every=1)
     env = DoorEnv(base.env)
-    for rho in (0.0, 0.9):
+    key = jax.random.PRNGKey(0)
+    # rho = 0 (every study's default path, run by the other tests) carries no noise state.
+    assert train.make_begin_task(base, env)(train.make_agent(base).init(key), 0, 0, key).noise is None
+    for rho in (0.9,):
         cfg = dataclasses.replace(base, noise_correlation=rho)
         agent = train.make_agent(cfg)
-        key = jax.random.PRNGKey(0)
         carry = train.make_begin_task(cfg, env)(agent.init(key), 0, 0, key)
-        assert (carry.noise is None) == (rho == 0)
+        assert carry.noise is not None
         actor, critic = agent.params(carry.agent, 0)
         carry, traj = jax.jit(train.make_rollout(cfg, env))(carry, actor, critic, 0)
         mean, log_std = actor_apply(actor, traj.obs)
