@@ -26,7 +26,8 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    chunk of phase 1 (``wall_3_seeds_over_1``).
 3b. **One minibatch step** (issue 13): the agent's step alone, at task 5 for HN-PPO (five earlier tasks
    held; for the output rule the trainer's step inside an open head session), on a synthetic minibatch of
-   the trainer's shape: ``update_step_ms`` (median over ``--repeats`` of 10 chained calls), the bytes its
+   the trainer's shape: ``update_step_ms`` (median over ``--repeats`` of 16 steps in one ``lax.scan``, state donated, as the
+   trainer runs them: :func:`_time_scanned_steps`), the bytes its
    passes move (``update_step_bytes``, :func:`step_traffic_bytes`) and the fused minimum
    (``update_step_min_bytes``), ``machine_copy_gbps`` (:func:`machine_copy_gbps`, in the same run), and
    ``update_step_over_floor`` = step time / (bytes / bandwidth); PPO's step on the same minibatch shape
