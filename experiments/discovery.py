@@ -21,13 +21,7 @@ import sys
 from pathlib import Path
 
 from experiments.report import load_run
-
-
-def parse_tasks(text: str) -> tuple[int, ...]:
-    if "-" in text:
-        lo, hi = text.split("-")
-        return tuple(range(int(lo), int(hi) + 1))
-    return tuple(int(t) for t in text.split(","))
+from experiments.run_cl import parse_tasks
 
 
 def attempts(results: dict, tasks: tuple[int, ...], level: float = 0.5) -> list[dict]:

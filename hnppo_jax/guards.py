@@ -25,6 +25,15 @@ def tree_select(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
 
 
+def select_per_seed(chosen: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Per seed (the leading axis of every leaf): ``on_true``'s slice where ``chosen`` [seeds] holds, else
+    ``on_false``'s."""
+    def pick(a, b):
+        return jnp.where(chosen.reshape(chosen.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree_util.tree_map(pick, on_true, on_false)
+
+
 def keep_finite_per_seed(new: Any, fallback: Any) -> tuple[Any, jax.Array]:
     """``(healed, ok)``: for every seed (the leading axis of each leaf) whose entries in ``new`` are not all
     finite, that seed's slice of ``fallback`` instead; ``ok`` [seeds] says which seeds were kept.
@@ -34,8 +43,4 @@ def keep_finite_per_seed(new: Any, fallback: Any) -> tuple[Any, jax.Array]:
     it runs on the state between chunks, where one seed's failure must not cost the other seeds anything.
     """
     ok = jax.vmap(tree_all_finite)(new)
-
-    def pick(a, b):
-        return jnp.where(ok.reshape(ok.shape + (1,) * (a.ndim - 1)), a, b)
-
-    return jax.tree_util.tree_map(pick, new, fallback), ok
+    return select_per_seed(ok, new, fallback), ok

@@ -435,18 +435,15 @@ def _plots(out: Path, method: str, tasks, seeds, progress, R) -> None:
 @functools.lru_cache(maxsize=None)
 def _select_seeds_program():
     import jax
-    import jax.numpy as jnp
 
-    def select(chosen, on_true, on_false):
-        return jax.tree_util.tree_map(
-            lambda a, b: jnp.where(chosen.reshape(chosen.shape + (1,) * (a.ndim - 1)), a, b), on_true, on_false)
+    from hnppo_jax.guards import select_per_seed
 
-    return jax.jit(select)
+    return jax.jit(select_per_seed)
 
 
 def select_seeds(chosen, on_true, on_false):
-    """Per seed (the leading axis of every leaf): ``on_true``'s slice where ``chosen`` [seeds] holds, else
-    ``on_false``'s."""
+    """The jitted :func:`hnppo_jax.guards.select_per_seed`: per seed, ``on_true``'s slice where ``chosen``
+    [seeds] holds, else ``on_false``'s."""
     return _select_seeds_program()(chosen, on_true, on_false)
 
 
@@ -516,7 +513,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     # On one device, called exactly as every other caller does: the lru caches then share one compile.
     on = {} if layout is None else {"layout": layout}
     # The stall-restart settings shape no program: every study shares the compiled agent programs.
-    progs = agent_programs(dataclasses.replace(config, restart_every=0, restart_below=0.01), **on)
+    progs = agent_programs(config.without_restart(), **on)
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
     evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)

@@ -73,10 +73,11 @@ class TrainConfig:
     success over that chunk is below ``restart_below`` begins the task again from the state it started the
     task with (the method's own task start, drawn with a new key: a new embedding or fresh agent, new envs),
     and the task's budget goes on counting. Why: a lever door is found by a seed or never (every method's
-    success curve jumps from 0 to ~1 within 0.4M steps, at a time spread over the whole budget), and an
-    attempt that has not found it by mid-task rarely does later (docs/RESULTS.md, the restart study), so a
-    second draw of the start is worth more than the rest of a stalled attempt. The decision reads only the
-    training rollouts (never the held-out evaluation).
+    success curve jumps from 0 to ~1 within 0.4M steps, at a time spread over the whole budget), and on the
+    push doors an attempt that has not found it by mid-task finds it less often later than a new attempt
+    does (``python -m experiments.discovery``). On the pull doors that rate is flat, and the restart study
+    found them in none of 18 attempts (README, "When the lever doors are found"): it stays off in the
+    presets. The decision reads only the training rollouts (never the held-out evaluation).
     """
 
     method: str = "hnppo"
@@ -160,9 +161,15 @@ class TrainConfig:
         """The fields that shape the compiled chunk program (method -> agent kind; budgets dropped)."""
         kind = "hnppo-fc" if self.method == "hnppo-fc" else ("hnppo" if self.is_hn else "ppo")
         return dataclasses.replace(
-            self, method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1, eval_seed=0,
-            restart_every=0, restart_below=0.01,
-            hnppo=self.hnppo if self.is_hn else HNPPOConfig(), ppo=PPOAgentConfig() if self.is_hn else self.ppo)
+            self.without_restart(), method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1,
+            eval_seed=0, hnppo=self.hnppo if self.is_hn else HNPPOConfig(),
+            ppo=PPOAgentConfig() if self.is_hn else self.ppo)
+
+    def without_restart(self) -> "TrainConfig":
+        """This config with the stall restart at its defaults (off): the restart is host-side scheduling and
+        shapes no compiled program."""
+        off = {f.name: f.default for f in dataclasses.fields(self) if f.name in ("restart_every", "restart_below")}
+        return dataclasses.replace(self, **off)
 
 
 # --------------------------------------------------------------------------------------------- agents
