@@ -89,12 +89,15 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 def parse_updates(text: str) -> tuple[int, ...]:
     """``"144"`` -> (144,); ``"144,144,216,216,216,216"`` -> one per task id."""
+    from door_mjx.tasks import NUM_TASKS
+
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an int or six comma-separated ints, got {text!r}") from None
-    if len(values) not in (1, 6):
-        raise argparse.ArgumentTypeError(f"expected one value or six (one per task id 0-5), got {len(values)}")
+        raise argparse.ArgumentTypeError(f"expected an int or {NUM_TASKS} comma-separated ints, got {text!r}") from None
+    if len(values) not in (1, NUM_TASKS):
+        raise argparse.ArgumentTypeError(f"expected one value or {NUM_TASKS} (one per task id 0-{NUM_TASKS - 1}), "
+                                         f"got {len(values)}")
     return values
 
 
@@ -116,6 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "default; TrainConfig.restart_every)")
     g.add_argument("--restart-below", type=float, default=None,
                    help="stall restart: the training success below which a seed restarts (default 0.01)")
+    g.add_argument("--end-task-at", type=float, default=None,
+                   help="end a task after the first chunk in which every seed's training success is at least P "
+                        "(default: off, every task runs its whole budget; TrainConfig.end_task_at)")
+    g.add_argument("--carry-budget", action="store_true", default=None,
+                   help="with --end-task-at: the chunks a task leaves unspent are added to the next task's "
+                        "budget (TrainConfig.carry_budget)")
     for flag, typ in [("--num-envs", int), ("--rollout-steps", int),
                       ("--steps-per-task", int), ("--epochs", int), ("--minibatches", int),
                       ("--eval-every", int), ("--eval-worlds", int), ("--episode-length", int),
@@ -272,7 +281,8 @@ def build_config(args, parser):
             eval_worlds=pick(args.eval_worlds, pre.eval_worlds), gamma=pick(args.gamma, 0.99),
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
             eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
-            restart_every=pick(args.restart_every, 0), restart_below=pick(args.restart_below, 0.01))
+            restart_every=pick(args.restart_every, 0), restart_below=pick(args.restart_below, 0.01),
+            end_task_at=args.end_task_at, carry_budget=bool(args.carry_budget))
     except ValueError as exc:
         parser.error(str(exc))
     return config

@@ -295,7 +295,8 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "after_training_success": [[float(R[s, i, i]) for i in range(len(tasks))] for s in range(len(seeds))],
         "curves": progress["curves"],
         "env_steps": progress["env_steps"],
-        "env_steps_per_task": [config.updates_per_task[t] * config.batch_size for t in tasks],
+        # what each task ran (below its budget where TrainConfig.end_task_at ended it early)
+        "env_steps_per_task": [c["env_steps"][-1] for c in progress["curves"]],
         "nonfinite_updates": progress["nonfinite_updates"],
         "nonfinite_resets": progress["nonfinite_resets"],
         "nonfinite_rollbacks": progress["nonfinite_rollbacks"],
@@ -303,9 +304,17 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "start_transfer": progress.get("start_transfer", [None] * len(progress["rows"])),
         # stall restarts (TrainConfig.restart_every): per task, per seed, the chunks after which it began again
         "restarts": progress.get("restarts", [[[] for _ in seeds] for _ in progress["rows"]]),
+        # per task: its budget in chunks (with what earlier tasks passed on), the chunks it ran, and
+        # whether the early end stopped it (TrainConfig.end_task_at / carry_budget)
+        "task_chunks": progress.get("task_chunks", [_task_chunks(config, t, c) for t, c in zip(tasks, progress["curves"])]),
         "wall_time_s": progress["wall_time_s"],
     }
     return results
+
+
+def _task_chunks(config, task, curve) -> dict:
+    """The ``task_chunks`` entry of a task recorded before the early end existed: its whole budget, run."""
+    return {"budget": config.chunks(task), "run": len(curve["env_steps"]), "ended_early": False}
 
 
 def write_outputs(out: Path, record: dict, config, method: str, tasks, seeds, progress: dict) -> dict:
@@ -512,8 +521,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     seeds_arr = place(jnp.asarray(seeds, jnp.uint32), layout)
     # On one device, called exactly as every other caller does: the lru caches then share one compile.
     on = {} if layout is None else {"layout": layout}
-    # The stall-restart settings shape no program: every study shares the compiled agent programs.
-    progs = agent_programs(config.without_restart(), **on)
+    # The task scheduling (restart, early end) shapes no program: every study shares the compiled programs.
+    progs = agent_programs(config.without_schedule(), **on)
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
     evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)
@@ -522,7 +531,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     agents = progs["init"](seeds_arr)
     actors: dict[int, object] = {}
     progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
-                "nonfinite_resets": [], "nonfinite_rollbacks": [], "start_transfer": [], "restarts": [], "wall_time_s": 0.0, "done_tasks": 0}
+                "nonfinite_resets": [], "nonfinite_rollbacks": [], "start_transfer": [], "restarts": [],
+                "task_chunks": [], "wall_time_s": 0.0, "done_tasks": 0}
     found = load_latest_intact(out, agents, progs["actor"](agents, 0), log, record) if resume else None
     if found is not None:
         _, agents, actors, progress = found
@@ -531,6 +541,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         progress.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(progress["done_tasks"])])
         progress.setdefault("start_transfer", [None] * progress["done_tasks"])
         progress.setdefault("restarts", [[[] for _ in seeds] for _ in range(progress["done_tasks"])])
+        progress.setdefault("task_chunks", [_task_chunks(config, tasks[q], progress["curves"][q])
+                                            for q in range(progress["done_tasks"])])
         log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
     progress["study"] = record
     if writer:
@@ -565,7 +577,11 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         rollbacks = np.zeros(n_seeds, np.int64)
         good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
         steps_task = 0
-        n_chunks = config.chunks(task)
+        # What the earlier tasks left unspent (TrainConfig.carry_budget), from the record, so a resumed study
+        # gives each task the budget the uninterrupted one would.
+        carried = sum(tc["budget"] - tc["run"] for tc in progress["task_chunks"]) if config.carry_budget else 0
+        n_chunks = config.chunks(task) + carried
+        ended_early = False
         restarts: list[list[int]] = [[] for _ in seeds]  # per seed, the chunks after which it restarted
         for c in range(n_chunks):
             t0 = time.time()
@@ -605,6 +621,14 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 f"steps {progress['env_steps']}/{total_steps} per seed | {n_seeds * config.eval_every * config.batch_size / dt:.0f} "
                 f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
                 f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - t_start)} eta {eta}")
+            # Before the restart: a task that ends restarts no seed.
+            if config.end_task_at is not None and c + 1 < n_chunks and all(
+                    curve["train_success"][s][-1] >= config.end_task_at for s in range(n_seeds)):
+                ended_early = True
+                log(f"[{label}] task {task} chunk {c + 1}: training success >= {config.end_task_at} in every seed; "
+                    f"the task ends, {n_chunks - c - 1} chunks unspent"
+                    + (" (passed to the next task)" if config.carry_budget else ""))
+                break
             if config.restart_every and (c + 1) % config.restart_every == 0 and c + 1 < n_chunks:
                 stalled = np.asarray([curve["train_success"][s][-1] < config.restart_below for s in range(n_seeds)])
                 if stalled.any():
@@ -651,6 +675,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         progress["nonfinite_rollbacks"].append(rollbacks.tolist())
         progress["start_transfer"].append(transfer)
         progress["restarts"].append(restarts)
+        progress["task_chunks"].append({"budget": n_chunks, "run": len(curve["env_steps"]), "ended_early": ended_early})
         progress["done_tasks"] = pos + 1
         progress["wall_time_s"] = time.time() - t_start
         if out is not None:

@@ -50,6 +50,10 @@ HN_METHODS = ("hnppo-fresh", "hnppo", "hnppo-fc")
 FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
 
 
+# TrainConfig fields that only schedule chunks on the host (which task, when to restart or end it).
+SCHEDULE_FIELDS = ("restart_every", "restart_below", "end_task_at", "carry_budget")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """One study's hyperparameters (defaults: the paper's budgets, see experiments/presets.py).
@@ -78,6 +82,16 @@ class TrainConfig:
     does (``python -m experiments.discovery``). On the pull doors that rate is flat, and the restart study
     found them in none of 18 attempts (README, "When the lever doors are found"): it stays off in the
     presets. The decision reads only the training rollouts (never the held-out evaluation).
+
+    ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
+    extension. A task ends after the first chunk in which every seed's training success is at least
+    ``end_task_at`` (the seeds move through the tasks together, so one seed still searching keeps the task
+    going for all); with ``carry_budget`` the chunks it left unspent are added to the next task's budget,
+    so the study never runs more policy steps per seed than ``updates_per_task`` sums to. Why: the doors
+    differ by 10x in what they need (task 1 is learned in 0.2M steps after task 0, the lever-pull doors
+    are found at a flat, low rate over the whole budget: ``python -m experiments.discovery``), so a
+    fixed budget per task spends most of a study where nothing is left to learn. Like the restart, the
+    decision reads only the training rollouts.
     """
 
     method: str = "hnppo"
@@ -98,6 +112,8 @@ class TrainConfig:
     noise_correlation: float = 0.0
     restart_every: int = 0
     restart_below: float = 0.01
+    end_task_at: float | None = None
+    carry_budget: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -131,6 +147,15 @@ class TrainConfig:
         if isinstance(self.restart_below, bool) or not (
                 isinstance(self.restart_below, (int, float)) and 0.0 <= self.restart_below <= 1.0):
             raise ValueError(f"restart_below must be a training success rate in [0, 1], got {self.restart_below!r}")
+        if self.end_task_at is not None and (isinstance(self.end_task_at, bool) or not (
+                isinstance(self.end_task_at, (int, float)) and 0.0 < self.end_task_at <= 1.0)):
+            raise ValueError(f"end_task_at must be a training success rate in (0, 1] or None (off), "
+                             f"got {self.end_task_at!r}")
+        if not isinstance(self.carry_budget, bool):
+            raise ValueError(f"carry_budget must be a bool, got {self.carry_budget!r}")
+        if self.carry_budget and self.end_task_at is None:
+            raise ValueError("carry_budget passes on the chunks a task leaves unspent, and only end_task_at "
+                             "ends a task early: set end_task_at too")
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
@@ -161,14 +186,14 @@ class TrainConfig:
         """The fields that shape the compiled chunk program (method -> agent kind; budgets dropped)."""
         kind = "hnppo-fc" if self.method == "hnppo-fc" else ("hnppo" if self.is_hn else "ppo")
         return dataclasses.replace(
-            self.without_restart(), method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1,
+            self.without_schedule(), method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1,
             eval_seed=0, hnppo=self.hnppo if self.is_hn else HNPPOConfig(),
             ppo=PPOAgentConfig() if self.is_hn else self.ppo)
 
-    def without_restart(self) -> "TrainConfig":
-        """This config with the stall restart at its defaults (off): the restart is host-side scheduling and
-        shapes no compiled program."""
-        off = {f.name: f.default for f in dataclasses.fields(self) if f.name in ("restart_every", "restart_below")}
+    def without_schedule(self) -> "TrainConfig":
+        """This config with the host-side task scheduling at its defaults (off): the stall restart and the
+        early end shape no compiled program."""
+        off = {f.name: f.default for f in dataclasses.fields(self) if f.name in SCHEDULE_FIELDS}
         return dataclasses.replace(self, **off)
 
 

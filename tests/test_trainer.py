@@ -303,8 +303,11 @@ BAD = [
     (["--noise-correlation", "nan"], "noise_correlation must be in [0, 1)"),
     (["--restart-every", "-1"], "restart_every must be an int >= 0"),
     (["--restart-below", "1.5"], "restart_below must be a training success rate in [0, 1]"),
-    (["--updates-per-task", "2,2"], "expected one value or six"),
-    (["--updates-per-task", "2,2,x,2,2,2"], "expected an int or six comma-separated ints"),
+    (["--updates-per-task", "2,2"], "expected one value or 6"),
+    (["--updates-per-task", "2,2,x,2,2,2"], "expected an int or 6 comma-separated ints"),
+    (["--end-task-at", "0"], "end_task_at must be a training success rate in (0, 1]"),
+    (["--end-task-at", "1.5"], "end_task_at must be a training success rate in (0, 1]"),
+    (["--carry-budget"], "set end_task_at too"),
     (["--updates-per-task", "2,2,2,2,2,0"], "--updates-per-task must be positive"),
 ]
 
@@ -980,6 +983,48 @@ def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_sta
     _run(budgets, "ppo", "--updates-per-task", "2,4,2,2,2,2")
     got = _load(budgets)
     assert got["env_steps_per_task"] == [2 * 64, 4 * 64] and len(got["curves"][1]["env_steps"]) == 4
+
+
+def test_early_end_passes_the_unspent_budget_on(runs, monkeypatch, tmp_path):
+    """--end-task-at / --carry-budget, with the chunk's training success replaced (a smoke run opens
+    nothing): task 0 ends after its first chunk when every seed clears the threshold, its unspent chunk is
+    added to task 1's budget, and no seed runs more policy steps than the budgets sum to. One seed below
+    the threshold keeps the task going for both; without --carry-budget the next task keeps its own budget.
+    The early end is host-side scheduling: the study's compiled programs are shared."""
+    _, outs = runs
+    parser = run_cl.build_parser()
+    argv = ["--method", "ppo", "--out", "x", *SMOKE, "--updates-per-task", "2,4,2,2,2,2"]
+    config = run_cl.build_config(parser.parse_args(argv + ["--end-task-at", "0.5", "--carry-budget"]), parser)
+    assert config.program_key() == run_cl.build_config(parser.parse_args(argv), parser).program_key()
+    real = study_lib.chunk_program(config.program_key())
+    solved = {"seeds": (1.0, 1.0)}
+
+    def chunk(carry, slot, task):
+        carry, m = real(carry, slot, task)
+        if int(task) == 0:  # task 0 "solved" at the level given; task 1 never
+            m = {**m, "train_success": np.broadcast_to(np.asarray(solved["seeds"])[:, None], m["train_success"].shape)}
+        return carry, m
+
+    monkeypatch.setattr(study_lib, "chunk_program", lambda key: chunk)
+    got = study_lib.run_study(config, (0, 1), (1, 2))
+    assert got["task_chunks"] == [{"budget": 2, "run": 1, "ended_early": True},
+                                  {"budget": 5, "run": 5, "ended_early": False}]
+    assert got["env_steps_per_task"] == [64, 5 * 64] and got["env_steps"] == 6 * 64  # the sum of the budgets
+    assert got["curves"][1]["env_steps"] == [64 * (c + 1) for c in range(5)]
+    kept = study_lib.run_study(dataclasses.replace(config, carry_budget=False), (0, 1), (1, 2))
+    assert [c["budget"] for c in kept["task_chunks"]] == [2, 4] and kept["env_steps"] == 5 * 64
+    assert kept["curves"][0] == got["curves"][0]  # the same first chunk, then the same end
+    out = tmp_path / "resumed"
+    study_lib.run_study(config, (0, 1), (1, 2), out, stop_after_task=0)
+    resumed = study_lib.run_study(config, (0, 1), (1, 2), out, resume=True)
+    assert _numbers(resumed) == _numbers(got)  # the carried chunk is read back from the record
+    solved["seeds"] = (1.0, 0.4)
+    one_short = study_lib.run_study(config, (0, 1), (1, 2))
+    assert one_short["task_chunks"][0] == {"budget": 2, "run": 2, "ended_early": False}
+    assert one_short["env_steps_per_task"] == [2 * 64, 4 * 64]
+    # A study recorded before the early end existed reads as every task run whole.
+    plain = _load(outs["ppo"])
+    assert plain["task_chunks"] == [{"budget": 2, "run": 2, "ended_early": False}] * 2
 
 
 def test_select_seeds_takes_each_seeds_slice_from_the_chosen_tree():
