@@ -67,7 +67,8 @@ PAPER = Preset(
 # reg_loss under the output rule. The stall restart (TrainConfig.restart_every) stays off: with it and 3.54M
 # steps per lever door, the push doors were learned in 3/3 seeds each but the pull doors in none of 18
 # attempts (A 0.665 against 0.695 without it; docs/runs/hnppo-restart-0-5-3s, README "When the lever doors
-# are found"). `--update-rule paper` restores the paper's step; on this preset pass
+# are found"). The early end of a solved task (TrainConfig.end_task_at / carry_budget) stays off until its
+# study is in: it only moves budget between tasks. `--update-rule paper` restores the paper's step; on this preset pass
 # `--lr 2e-6 --adam-flavor optax --hnet-init torch` with it for the previous cpu settings.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6,
              epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
