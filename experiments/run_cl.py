@@ -152,6 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "with the actor's output layer at PPO's init (previous-output-reset), or, per seed, previous "
                         "when that network already opens the new door on training worlds, else the output reset "
                         "(transfer-gated)")
+    g.add_argument("--critic-start", choices=("previous", "reset"), default=None,
+                   help="HN-PPO with a generated critic and a task start other than drawn: a new task's critic "
+                        "starts at the previous task's (previous, the default) or at PPO's initial critic "
+                        "(reset; HNPPOConfig.critic_start)")
     g.add_argument("--transfer-threshold", type=float, default=None,
                    help="transfer-gated start: the previous network's success on the new task (fresh training "
                         "worlds) at or above which it is kept (default 0.5)")
@@ -243,6 +247,12 @@ def build_config(args, parser):
             ent_coef=pick(args.ent_coef, hn_default.loss.ent_coef), vf_coef=pick(args.vf_coef, hn_default.loss.vf_coef),
             value_loss=pick(args.value_loss, hn_default.loss.value_loss),
             mean_bound_coef=pick(args.mean_bound_coef, hn_default.loss.mean_bound_coef))
+        hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
+                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr, args.task_start,
+                   args.transfer_threshold, args.critic_start)
+        if method not in HN_METHODS and any(v is not None for v in hn_only):
+            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
+                         f"apply to the hnppo methods, not {method}")
         hn = dataclasses.replace(
             hn_default, lr=pick(args.lr, hn_default.lr), beta=pick(beta, hn_default.beta),
             max_grad_norm=pick(args.max_grad_norm, hn_default.max_grad_norm),
@@ -254,8 +264,11 @@ def build_config(args, parser):
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
             task_start=pick(args.task_start, hn_default.task_start),
+            critic_start=pick(args.critic_start, hn_default.critic_start),
             transfer_threshold=pick(args.transfer_threshold, hn_default.transfer_threshold),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
+        if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
+            parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
             ent_coef=pick(args.ent_coef, ppo_default.loss.ent_coef),
@@ -266,14 +279,6 @@ def build_config(args, parser):
             ppo_default, lr=pick(args.lr, ppo_default.lr),
             max_grad_norm=pick(args.max_grad_norm, ppo_default.max_grad_norm),
             adam_eps=pick(args.adam_eps, ppo_default.adam_eps), loss=ppo_loss)
-        hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
-                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr, args.task_start,
-                   args.transfer_threshold)
-        if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
-            parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
-        if method not in HN_METHODS and any(v is not None for v in hn_only):
-            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
-                         f"apply to the hnppo methods, not {method}")
         config = TrainConfig(
             method=method, env=env, hnppo=hn, ppo=ppo, num_envs=num_envs, rollout_steps=rollout,
             updates_per_task=ups, epochs=pick(args.epochs, pre.epochs),

@@ -30,7 +30,7 @@ from flax import struct
 from hnppo_jax.guards import tree_select
 from hnppo_jax.head_step import augmented_features, head_coefficients, solve_head_step
 from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, generate_params, hypernet_init, last_hidden,
-                                output_layer_mask, ppo_init_flat, record_targets)
+                                critic_mask, output_layer_mask, ppo_init_flat, record_targets)
 from hnppo_jax.networks import NetworkSpec, Params, init_critic, unflatten_target
 from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
 from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
@@ -42,6 +42,7 @@ HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss=
 
 UPDATE_RULES = ("paper", "output")
 TASK_STARTS = ("drawn", "previous", "previous-output-reset", "transfer-gated")
+CRITIC_STARTS = ("previous", "reset")
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> None:
@@ -87,6 +88,14 @@ class HNPPOConfig:
     training and lost it after the reset; the reset alone learns the push doors. The trainer measures the
     success (it needs the env) and passes the decision to :func:`start_task`; ``state.start_transfer``
     records the measured success (-1 at the first task).
+
+    ``critic_start`` (the generated critic at a new task, with a task start other than ``drawn``):
+    ``previous`` (the default) starts it where the actor starts, at the previous task's critic; ``reset``
+    writes PPO's initial critic (orthogonal, gain sqrt(2)) into the new task's slot by the same head solve,
+    the generated counterpart of HN-PPO+fc's fresh critic. Why: the previous task's value function predicts
+    that task's returns; on a new door its errors are the advantages of the first updates, a bias a fresh
+    critic does not have (the loss of plasticity in carried value functions: Nikishin et al. 2022, Lyle
+    et al. 2022). Measured in docs/RESULTS.md.
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -110,6 +119,7 @@ class HNPPOConfig:
     update_rule: str = "paper"
     head_ridge: float = 1e-6
     task_start: str = "drawn"
+    critic_start: str = "previous"
     transfer_threshold: float = 0.5
     transfer_worlds: int = 32
 
@@ -140,6 +150,14 @@ class HNPPOConfig:
         _check_positive("head_ridge", self.head_ridge)
         if self.task_start not in TASK_STARTS:
             raise ValueError(f"HNPPOConfig.task_start must be one of {TASK_STARTS}, got {self.task_start!r}")
+        if self.critic_start not in CRITIC_STARTS:
+            raise ValueError(f"HNPPOConfig.critic_start must be one of {CRITIC_STARTS}, got {self.critic_start!r}")
+        if self.critic_start == "reset" and not self.generated_critic:
+            raise ValueError("HNPPOConfig.critic_start='reset' resets the generated critic; without one "
+                             "(HN-PPO+fc) the critic is fresh at every task already")
+        if self.critic_start == "reset" and self.task_start == "drawn":
+            raise ValueError("HNPPOConfig.critic_start='reset' needs a task start that writes the new task's "
+                             "network (previous, previous-output-reset, transfer-gated), not 'drawn'")
         if isinstance(self.transfer_threshold, bool) or not (
                 isinstance(self.transfer_threshold, (int, float)) and 0.0 <= self.transfer_threshold <= 1.0):
             raise ValueError(f"HNPPOConfig.transfer_threshold must be a success rate in [0, 1], "
@@ -314,7 +332,8 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
                        reset_output: jax.Array | bool = False) -> Params:
     """The head changed (smallest change) so that task ``task_id`` generates the previous task's recorded
     network (with ``reset_output``, a bool or traced flag: its actor output layer at PPO's init, drawn from
-    ``key``) while every earlier task keeps its own; unchanged for task 0."""
+    ``key``; with ``config.critic_start="reset"``: its critic at PPO's init, from the same draw) while every
+    earlier task keeps its own; unchanged for task 0."""
     kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
     features = last_hidden(theta, embeddings)
     outputs = features @ kernel + bias
@@ -322,10 +341,14 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     earlier = slots < task_id
     current = slots == task_id
     previous = targets[jnp.maximum(task_id - 1, 0)]
-    if not (isinstance(reset_output, bool) and not reset_output):
+    reset_critic = config.critic_start == "reset"
+    if reset_critic or not (isinstance(reset_output, bool) and not reset_output):
         spec = config.hypernet_spec
         fresh = ppo_init_flat(jax.random.PRNGKey(0) if key is None else key, spec)
-        previous = jnp.where(output_layer_mask(spec) & reset_output, fresh, previous)
+        reset = output_layer_mask(spec) & reset_output
+        if reset_critic:
+            reset = reset | critic_mask(spec)
+        previous = jnp.where(reset, fresh, previous)
     desired = jnp.where(earlier[:, None], targets - outputs, 0.0)
     desired = jnp.where(current[:, None], (previous - outputs[task_id])[None, :], desired)
     d_kernel, d_bias, _ = solve_head_step(features, earlier | current, desired, config.head_ridge)

@@ -145,6 +145,13 @@ def output_layer_mask(spec: HypernetSpec) -> jax.Array:
     return jnp.concatenate(pieces)
 
 
+def critic_mask(spec: HypernetSpec) -> jax.Array:
+    """``[n_outputs]`` bool: the generated critic's numbers (all False without a generated critic)."""
+    pieces = [jnp.full((math.prod(shape),), path.startswith("critic/"), bool)
+              for path, shape in target_shapes(spec.target, spec.generated_critic).items()]
+    return jnp.concatenate(pieces)
+
+
 def _ppo_init_std(spec: HypernetSpec) -> jax.Array:
     """``[n_outputs]``: std of PPO's init per generated number; 0 for biases and the log-std."""
     pieces = []

@@ -289,6 +289,37 @@ def test_task_start_previous_output_reset_keeps_the_trunk_and_resets_the_output_
     np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)  # both earlier tasks held
 
 
+def test_critic_start_reset_writes_ppos_initial_critic_and_keeps_the_previous_actor():
+    """critic_start='reset' with the previous start: the new task's generated critic is PPO's initial critic
+    (zero biases, PPO's weight scale), its actor exactly the previous task's; earlier tasks held. Settings
+    that cannot reset a generated critic are refused."""
+    from hnppo_jax.hypernet import critic_mask, ppo_init_flat
+
+    cfg = _output_config(task_start="previous", critic_start="reset")
+    step = jax.jit(make_update_step(cfg))
+    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
+    spec = cfg.hypernet_spec
+    state = _two_tasks_then_the_third(cfg, step, start, batch_seed=50)
+    outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
+    critic = np.asarray(critic_mask(spec))
+    targets = np.asarray(state.targets)
+    assert 0 < critic.sum() < critic.size
+    np.testing.assert_allclose(outs[2][~critic], targets[1][~critic], atol=2e-5)  # the actor: task 1's
+    init = np.asarray(ppo_init_flat(jax.random.PRNGKey(3), spec))
+    np.testing.assert_allclose(outs[2][critic & (init == 0)], 0.0, atol=2e-5)  # the critic's zero biases
+    weights = critic & (init != 0)
+    assert np.std(outs[2][weights]) == pytest.approx(np.std(init[weights]), rel=0.3)  # PPO's scale
+    assert np.max(np.abs(outs[2][critic] - targets[1][critic])) > 1e-3  # not task 1's critic
+    np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)  # both earlier tasks held
+    assert not np.asarray(critic_mask(dataclasses.replace(cfg, critic_start="previous", generated_critic=False)
+                                      .hypernet_spec)).any()
+    for bad, message in (({"critic_start": "fresh"}, "critic_start must be one of"),
+                         ({"generated_critic": False}, "without one"),
+                         ({"task_start": "drawn"}, "not 'drawn'")):
+        with pytest.raises(ValueError, match=message):
+            dataclasses.replace(cfg, **bad)
+
+
 # ------------------------------------------------------------ the head session (one rollout's steps)
 
 

@@ -308,6 +308,9 @@ BAD = [
     (["--end-task-at", "0"], "end_task_at must be a training success rate in (0, 1]"),
     (["--end-task-at", "1.5"], "end_task_at must be a training success rate in (0, 1]"),
     (["--carry-budget"], "set end_task_at too"),
+    (["--critic-start", "reset", "--task-start", "drawn"], "not 'drawn'"),
+    (["--method", "hnppo-fc", "--task-start", "previous", "--critic-start", "reset"], "without one"),
+    (["--method", "ppo", "--critic-start", "reset"], "apply to the hnppo methods"),
     (["--updates-per-task", "2,2,2,2,2,0"], "--updates-per-task must be positive"),
 ]
 
