@@ -152,6 +152,42 @@ def pace_table(runs: list[dict], level: float = 0.9) -> list[str]:
     return lines
 
 
+# The paper's qualitative findings (SPEC section 5), each checked on every run of the methods it names.
+# (claim, label, metric, test on our mean, the paper's figure it rests on)
+FINDINGS = (
+    ("HN-PPO remembers: REM >= 0.99", "hnppo", "remembering", lambda v, ref: v >= 0.99, "REM 1.00"),
+    ("HN-PPO+fc remembers: REM >= 0.99", "hnppo-fc", "remembering", lambda v, ref: v >= 0.99, "REM 1.00"),
+    ("without the regularizer (beta = 0) HN-PPO+fc forgets: REM at least 0.1 below HN-PPO+fc's", "hnppo-fc-beta0",
+     "remembering", lambda v, ref: ref is not None and v <= ref - 0.1, "REM 0.24 against 1.00"),
+    ("fine-tuning forgets: REM < 0.99", "ppo-finetune", "remembering", lambda v, ref: v < 0.99, "REM 0.47"),
+    ("a fresh hypernetwork per task transfers nothing: FT <= 0.05", "hnppo-fresh", "forward_transfer",
+     lambda v, ref: v <= 0.05, "FT 0.03"),
+)
+
+
+def findings_table(runs: list[dict]) -> list[str]:
+    """The paper's qualitative findings, one row per claim and run of six tasks (``FINDINGS``): our mean
+    +- SEM, whether the claim holds on it, and the paper's figure; a claim with no such run says so."""
+    six = [r for r in runs if len(r["tasks"]) == 6]
+    lines = ["", "## The paper's findings, checked (runs of all six tasks)", "",
+             "| claim | run | ours (mean +- SEM) | holds | paper |", "|---|---|---|---|---|"]
+    for claim, label, key, test, paper in FINDINGS:
+        mine = [r for r in six if r["label"] == label]
+        if not mine:
+            lines.append(f"| {claim} | not run | | | {paper} |")
+            continue
+        # beta = 0's reference: the HN-PPO+fc run with the most seeds
+        ref_run = max((r for r in six if r["label"] == "hnppo-fc"), key=lambda r: len(r["seeds"]), default=None)
+        ref = None if ref_run is None else ref_run["metrics"]["mean"][key]
+        for r in mine:
+            mean, sem = r["metrics"]["mean"][key], r["metrics"]["sem"][key]
+            holds = "yes" if test(mean, ref) else "no"
+            n = len(r["seeds"])
+            lines.append(f"| {claim} | `{r['folder']}` ({n} seed{'s' if n != 1 else ''}) | {mean:.3f} +- {sem:.3f} | "
+                         f"{holds} | {paper} |")
+    return lines
+
+
 def _fmt(x, digits=2):
     return "" if x is None else f"{x:.{digits}f}"
 
@@ -204,6 +240,7 @@ def render(runs: list[dict]) -> str:
             ref = f" ({_fmt(paper.get(k), 3 if k == 'bwt_plus' else 2)})" if k in paper else ""
             cells.append(f"{mean[k]:.3f} +- {sem[k]:.3f}{ref}")
         lines.append(f"| {r['label']} `{r['folder']}` | " + " | ".join(cells) + " |")
+    lines += findings_table(runs)
     multi = [r for r in runs if len(r["tasks"]) > 1]
     for r in multi:
         R = _seed_mean(r["accuracy_matrix"])

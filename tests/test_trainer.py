@@ -395,6 +395,26 @@ def test_report_renders_tables_from_results(runs, tmp_path):
         report.main([str(tmp_path / "nothing")])
 
 
+def test_findings_table_checks_each_claim_on_the_runs_that_test_it():
+    from experiments import report
+
+    def run(label, folder, rem, ft=0.0, seeds=(1, 2, 3), tasks=range(6)):
+        metrics = {"remembering": rem, "forward_transfer": ft}
+        return {"label": label, "folder": folder, "tasks": list(tasks), "seeds": list(seeds),
+                "metrics": {"mean": metrics, "sem": {k: 0.01 for k in metrics}}}
+
+    rows = report.findings_table([run("hnppo", "a", 1.0), run("hnppo-fc", "b", 0.995),
+                                  run("hnppo-fc-beta0", "c", 0.9), run("ppo-finetune", "d", 0.995, seeds=(1,)),
+                                  run("hnppo-fresh", "e", 1.0, tasks=range(2))])
+    text = "\n".join(rows)
+    assert "| HN-PPO remembers: REM >= 0.99 | `a` (3 seeds) | 1.000 +- 0.010 | yes |" in text
+    assert "| `c` (3 seeds) | 0.900 +- 0.010 | no |" in text  # 0.9 is less than 0.1 below fc's 0.995
+    assert "| `d` (1 seed) | 0.995 +- 0.010 | no |" in text  # this fine-tuning run did not forget
+    assert "transfers nothing: FT <= 0.05 | not run |" in text  # a two-task run does not count
+    forgets = report.findings_table([run("hnppo-fc", "b", 0.995), run("hnppo-fc-beta0", "c", 0.5)])
+    assert "| `c` (3 seeds) | 0.500 +- 0.010 | yes |" in "\n".join(forgets)
+
+
 def test_make_train_task_one_program_for_every_task():
     """The whole-task function: one lax.scan, jitted once, reused for two task ids, seeds vmapped."""
     import jax
