@@ -577,9 +577,11 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         rollbacks = np.zeros(n_seeds, np.int64)
         good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
         steps_task = 0
-        # What the earlier tasks left unspent (TrainConfig.carry_budget), from the record, so a resumed study
-        # gives each task the budget the uninterrupted one would.
-        carried = sum(tc["budget"] - tc["run"] for tc in progress["task_chunks"]) if config.carry_budget else 0
+        # What the earlier tasks left unspent (TrainConfig.carry_budget): their own budgets less the chunks they
+        # ran (a task's recorded budget already holds what it was passed, so it is not the base). From the
+        # record, so a resumed study gives each task the budget the uninterrupted one would.
+        carried = (sum(config.chunks(tasks[q]) - tc["run"] for q, tc in enumerate(progress["task_chunks"]))
+                   if config.carry_budget else 0)
         n_chunks = config.chunks(task) + carried
         ended_early = False
         restarts: list[list[int]] = [[] for _ in seeds]  # per seed, the chunks after which it restarted

@@ -1010,9 +1010,10 @@ def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_sta
 
 def test_early_end_passes_the_unspent_budget_on(runs, monkeypatch, tmp_path):
     """--end-task-at / --carry-budget, with the chunk's training success replaced (a smoke run opens
-    nothing): task 0 ends after its first chunk when every seed clears the threshold, its unspent chunk is
-    added to task 1's budget, and no seed runs more policy steps than the budgets sum to. One seed below
-    the threshold keeps the task going for both; without --carry-budget the next task keeps its own budget.
+    nothing): tasks 0 and 1 end after their first chunk when every seed clears the threshold, what they
+    left unspent is added to the next task's budget (counted once: task 1's budget already holds task 0's
+    leftover), and no seed runs more policy steps than the budgets sum to, resumed or not. One seed below
+    the threshold keeps the task going for both; without --carry-budget each task keeps its own budget.
     The early end is host-side scheduling: the study's compiled programs are shared."""
     _, outs = runs
     parser = run_cl.build_parser()
@@ -1024,28 +1025,30 @@ def test_early_end_passes_the_unspent_budget_on(runs, monkeypatch, tmp_path):
 
     def chunk(carry, slot, task):
         carry, m = real(carry, slot, task)
-        if int(task) == 0:  # task 0 "solved" at the level given; task 1 never
+        if int(task) in (0, 1):  # tasks 0 and 1 "solved" at the level given; task 2 never
             m = {**m, "train_success": np.broadcast_to(np.asarray(solved["seeds"])[:, None], m["train_success"].shape)}
         return carry, m
 
     monkeypatch.setattr(study_lib, "chunk_program", lambda key: chunk)
-    got = study_lib.run_study(config, (0, 1), (1, 2))
+    tasks, seeds = (0, 1, 2), (1, 2)
+    got = study_lib.run_study(config, tasks, seeds)
     assert got["task_chunks"] == [{"budget": 2, "run": 1, "ended_early": True},
-                                  {"budget": 5, "run": 5, "ended_early": False}]
-    assert got["env_steps_per_task"] == [64, 5 * 64] and got["env_steps"] == 6 * 64  # the sum of the budgets
-    assert got["curves"][1]["env_steps"] == [64 * (c + 1) for c in range(5)]
-    kept = study_lib.run_study(dataclasses.replace(config, carry_budget=False), (0, 1), (1, 2))
-    assert [c["budget"] for c in kept["task_chunks"]] == [2, 4] and kept["env_steps"] == 5 * 64
-    assert kept["curves"][0] == got["curves"][0]  # the same first chunk, then the same end
+                                  {"budget": 5, "run": 1, "ended_early": True},
+                                  {"budget": 6, "run": 6, "ended_early": False}]
+    assert got["env_steps_per_task"] == [64, 64, 6 * 64] and got["env_steps"] == 8 * 64  # the budgets' sum
+    assert got["curves"][2]["env_steps"] == [64 * (c + 1) for c in range(6)]
     out = tmp_path / "resumed"
-    study_lib.run_study(config, (0, 1), (1, 2), out, stop_after_task=0)
-    resumed = study_lib.run_study(config, (0, 1), (1, 2), out, resume=True)
-    assert _numbers(resumed) == _numbers(got)  # the carried chunk is read back from the record
+    study_lib.run_study(config, tasks, seeds, out, stop_after_task=1)
+    resumed = study_lib.run_study(config, tasks, seeds, out, resume=True)
+    assert _numbers(resumed) == _numbers(got)  # the carried chunks are read back from the record
+    kept = study_lib.run_study(dataclasses.replace(config, carry_budget=False), tasks, seeds)
+    assert [c["budget"] for c in kept["task_chunks"]] == [2, 4, 2] and kept["env_steps"] == 4 * 64
+    assert kept["curves"][:2] == got["curves"][:2]  # the same first chunks, then the same ends
     solved["seeds"] = (1.0, 0.4)
-    one_short = study_lib.run_study(config, (0, 1), (1, 2))
-    assert one_short["task_chunks"][0] == {"budget": 2, "run": 2, "ended_early": False}
-    assert one_short["env_steps_per_task"] == [2 * 64, 4 * 64]
-    # A study recorded before the early end existed reads as every task run whole.
+    one_short = study_lib.run_study(config, tasks, seeds)
+    assert [(c["budget"], c["run"], c["ended_early"]) for c in one_short["task_chunks"]] == [
+        (2, 2, False), (4, 4, False), (2, 2, False)]
+    # The fixture's study, without the early end, reads as every task run whole.
     plain = _load(outs["ppo"])
     assert plain["task_chunks"] == [{"budget": 2, "run": 2, "ended_early": False}] * 2
 
