@@ -266,51 +266,45 @@ def test_task_start_previous_starts_the_new_task_at_the_previous_tasks_network()
         HNPPOConfig(task_start="best")
 
 
-def test_task_start_previous_output_reset_keeps_the_trunk_and_resets_the_output_layer():
-    """The new task starts at the previous task's network except the actor's mean layer and log-std, which
-    are PPO's init (mean weights of gain-0.01 scale, zero bias, the init log-std); earlier tasks held."""
-    from hnppo_jax.hypernet import output_layer_mask, ppo_init_flat
+def _check_partial_reset(cfg, reset_mask, what):
+    """Three tasks under ``cfg``'s task start: task 2's generated numbers are task 1's outside
+    ``reset_mask(spec)`` and PPO's init inside it (zero biases and log-std, PPO's weight scale, not task
+    1's numbers); tasks 0 and 1 held."""
+    from hnppo_jax.hypernet import ppo_init_flat
 
-    cfg = _output_config(task_start="previous-output-reset")
     step = jax.jit(make_update_step(cfg))
     start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
     spec = cfg.hypernet_spec
     state = _two_tasks_then_the_third(cfg, step, start, batch_seed=50)
     outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
-    mask = np.asarray(output_layer_mask(spec))
+    mask = np.asarray(reset_mask(spec))
     targets = np.asarray(state.targets)
-    assert 0 < mask.sum() < mask.size
-    np.testing.assert_allclose(outs[2][~mask], targets[1][~mask], atol=2e-5)  # trunk and critic: task 1's
+    assert 0 < mask.sum() < mask.size, what
+    np.testing.assert_allclose(outs[2][~mask], targets[1][~mask], atol=2e-5, err_msg=what)  # the rest: task 1's
     init = np.asarray(ppo_init_flat(jax.random.PRNGKey(3), spec))
-    np.testing.assert_allclose(outs[2][mask & (init == 0)], 0.0, atol=2e-5)  # biases / log-std: the init's zeros
-    weights = mask & (np.asarray(ppo_init_flat(jax.random.PRNGKey(4), spec)) != 0)
-    assert np.std(outs[2][weights]) == pytest.approx(np.std(init[weights]), rel=0.3)  # PPO's scale
-    assert np.max(np.abs(outs[2][mask] - targets[1][mask])) > 1e-3  # not task 1's output layer
-    np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)  # both earlier tasks held
+    np.testing.assert_allclose(outs[2][mask & (init == 0)], 0.0, atol=2e-5, err_msg=what)  # the init's zeros
+    weights = mask & (init != 0)
+    assert np.std(outs[2][weights]) == pytest.approx(np.std(init[weights]), rel=0.3), what  # PPO's scale
+    assert np.max(np.abs(outs[2][mask] - targets[1][mask])) > 1e-3, what  # not task 1's numbers
+    np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5, err_msg=what)  # both earlier tasks held
+
+
+def test_task_start_previous_output_reset_keeps_the_trunk_and_resets_the_output_layer():
+    """The new task starts at the previous task's network except the actor's mean layer and log-std, which
+    are PPO's init (mean weights of gain-0.01 scale, zero bias, the init log-std); earlier tasks held."""
+    from hnppo_jax.hypernet import output_layer_mask
+
+    _check_partial_reset(_output_config(task_start="previous-output-reset"), output_layer_mask, "output layer")
 
 
 def test_critic_start_reset_writes_ppos_initial_critic_and_keeps_the_previous_actor():
     """critic_start='reset' with the previous start: the new task's generated critic is PPO's initial critic
     (zero biases, PPO's weight scale), its actor exactly the previous task's; earlier tasks held. Settings
     that cannot reset a generated critic are refused."""
-    from hnppo_jax.hypernet import critic_mask, ppo_init_flat
+    from hnppo_jax.hypernet import critic_mask
 
     cfg = _output_config(task_start="previous", critic_start="reset")
-    step = jax.jit(make_update_step(cfg))
-    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
-    spec = cfg.hypernet_spec
-    state = _two_tasks_then_the_third(cfg, step, start, batch_seed=50)
-    outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
-    critic = np.asarray(critic_mask(spec))
-    targets = np.asarray(state.targets)
-    assert 0 < critic.sum() < critic.size
-    np.testing.assert_allclose(outs[2][~critic], targets[1][~critic], atol=2e-5)  # the actor: task 1's
-    init = np.asarray(ppo_init_flat(jax.random.PRNGKey(3), spec))
-    np.testing.assert_allclose(outs[2][critic & (init == 0)], 0.0, atol=2e-5)  # the critic's zero biases
-    weights = critic & (init != 0)
-    assert np.std(outs[2][weights]) == pytest.approx(np.std(init[weights]), rel=0.3)  # PPO's scale
-    assert np.max(np.abs(outs[2][critic] - targets[1][critic])) > 1e-3  # not task 1's critic
-    np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)  # both earlier tasks held
+    _check_partial_reset(cfg, critic_mask, "critic")
     assert not np.asarray(critic_mask(dataclasses.replace(cfg, critic_start="previous", generated_critic=False)
                                       .hypernet_spec)).any()
     for bad, message in (({"critic_start": "fresh"}, "critic_start must be one of"),
