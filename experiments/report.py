@@ -176,15 +176,22 @@ def findings_table(runs: list[dict]) -> list[str]:
         if not mine:
             lines.append(f"| {claim} | not run | | | {paper} |")
             continue
-        # beta = 0's reference: the HN-PPO+fc run with the most seeds
-        ref_run = max((r for r in six if r["label"] == "hnppo-fc"), key=lambda r: len(r["seeds"]), default=None)
-        ref = None if ref_run is None else ref_run["metrics"]["mean"][key]
         for r in mine:
             mean, sem = r["metrics"]["mean"][key], r["metrics"]["sem"][key]
-            holds = "yes" if test(mean, ref) else "no"
             n = len(r["seeds"])
-            lines.append(f"| {claim} | `{r['folder']}` ({n} seed{'s' if n != 1 else ''}) | {mean:.3f} +- {sem:.3f} | "
-                         f"{holds} | {paper} |")
+            where = f"`{r['folder']}` ({n} seed{'s' if n != 1 else ''})"
+            ref = None
+            if label == "hnppo-fc-beta0":  # against the HN-PPO+fc run of the same preset with the most seeds
+                ref_run = max((q for q in six if q["label"] == "hnppo-fc" and q.get("preset") == r.get("preset")),
+                              key=lambda q: len(q["seeds"]), default=None)
+                if ref_run is None:
+                    lines.append(f"| {claim} | {where} | {mean:.3f} +- {sem:.3f} | no HN-PPO+fc run to compare | "
+                                 f"{paper} |")
+                    continue
+                ref = ref_run["metrics"]["mean"][key]
+                where += f" against `{ref_run['folder']}` ({ref:.3f})"
+            holds = "yes" if test(mean, ref) else "no"
+            lines.append(f"| {claim} | {where} | {mean:.3f} +- {sem:.3f} | {holds} | {paper} |")
     return lines
 
 

@@ -247,12 +247,15 @@ def build_config(args, parser):
             ent_coef=pick(args.ent_coef, hn_default.loss.ent_coef), vf_coef=pick(args.vf_coef, hn_default.loss.vf_coef),
             value_loss=pick(args.value_loss, hn_default.loss.value_loss),
             mean_bound_coef=pick(args.mean_bound_coef, hn_default.loss.mean_bound_coef))
-        hn_only = (beta, args.embedding_dim, args.adam_flavor, args.critic_lr, args.head_lr, args.hnet_init,
-                   args.update_rule, args.head_bias_lr, args.hidden_lr, args.embedding_lr, args.task_start,
-                   args.transfer_threshold, args.critic_start)
-        if method not in HN_METHODS and any(v is not None for v in hn_only):
-            parser.error(f"--beta/--embedding-dim/--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule "
-                         f"apply to the hnppo methods, not {method}")
+        hn_only = {"--beta": beta, "--embedding-dim": args.embedding_dim, "--adam-flavor": args.adam_flavor,
+                   "--critic-lr": args.critic_lr, "--head-lr": args.head_lr, "--hnet-init": args.hnet_init,
+                   "--update-rule": args.update_rule, "--head-bias-lr": args.head_bias_lr,
+                   "--hidden-lr": args.hidden_lr, "--embedding-lr": args.embedding_lr,
+                   "--task-start": args.task_start, "--transfer-threshold": args.transfer_threshold,
+                   "--critic-start": args.critic_start}
+        given = [flag for flag, v in hn_only.items() if v is not None]
+        if method not in HN_METHODS and given:
+            parser.error(f"{'/'.join(given)} apply to the hnppo methods, not {method}")
         hn = dataclasses.replace(
             hn_default, lr=pick(args.lr, hn_default.lr), beta=pick(beta, hn_default.beta),
             max_grad_norm=pick(args.max_grad_norm, hn_default.max_grad_norm),

@@ -95,7 +95,8 @@ class HNPPOConfig:
     the generated counterpart of HN-PPO+fc's fresh critic. Why: the previous task's value function predicts
     that task's returns; on a new door its errors are the advantages of the first updates, a bias a fresh
     critic does not have (the loss of plasticity in carried value functions: Nikishin et al. 2022, Lyle
-    et al. 2022). Measured in docs/RESULTS.md.
+    et al. 2022). With ``transfer-gated`` the critic is reset whichever way the gate goes. Measured in the
+    README's "Results so far" (``docs/runs/hnppo-critic-0-5-3s``).
     """
 
     network: NetworkSpec = NetworkSpec()

@@ -629,7 +629,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 ended_early = True
                 log(f"[{label}] task {task} chunk {c + 1}: training success >= {config.end_task_at} in every seed; "
                     f"the task ends, {n_chunks - c - 1} chunks unspent"
-                    + (" (passed to the next task)" if config.carry_budget else ""))
+                    + (" (passed to the next task)" if config.carry_budget and pos + 1 < len(tasks) else ""))
                 break
             if config.restart_every and (c + 1) % config.restart_every == 0 and c + 1 < n_chunks:
                 stalled = np.asarray([curve["train_success"][s][-1] < config.restart_below for s in range(n_seeds)])

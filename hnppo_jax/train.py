@@ -163,6 +163,9 @@ class TrainConfig:
         if self.method == "hnppo-fresh" and self.hnppo.task_start == "transfer-gated":
             raise ValueError("hnppo-fresh starts a new agent at every task: there is no previous network for "
                              "task_start='transfer-gated' to keep")
+        if self.method == "hnppo-fresh" and self.hnppo.critic_start == "reset":
+            raise ValueError("hnppo-fresh starts a new agent (and critic) at every task: critic_start='reset' "
+                             "has nothing to reset")
         want_generated = self.method != "hnppo-fc"
         if self.is_hn and self.hnppo.generated_critic != want_generated:
             object.__setattr__(self, "hnppo", dataclasses.replace(self.hnppo, generated_critic=want_generated))

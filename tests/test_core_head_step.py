@@ -266,14 +266,14 @@ def test_task_start_previous_starts_the_new_task_at_the_previous_tasks_network()
         HNPPOConfig(task_start="best")
 
 
-def _check_partial_reset(cfg, reset_mask, what):
-    """Three tasks under ``cfg``'s task start: task 2's generated numbers are task 1's outside
-    ``reset_mask(spec)`` and PPO's init inside it (zero biases and log-std, PPO's weight scale, not task
-    1's numbers); tasks 0 and 1 held."""
+def _check_partial_reset(cfg, reset_mask, what, transfer=None):
+    """Three tasks under ``cfg``'s task start (``transfer``: the measured success a transfer-gated start
+    is given): task 2's generated numbers are task 1's outside ``reset_mask(spec)`` and PPO's init inside
+    it (zero biases and log-std, PPO's weight scale, not task 1's numbers); tasks 0 and 1 held."""
     from hnppo_jax.hypernet import ppo_init_flat
 
     step = jax.jit(make_update_step(cfg))
-    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
+    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg, transfer=transfer))
     spec = cfg.hypernet_spec
     state = _two_tasks_then_the_third(cfg, step, start, batch_seed=50)
     outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
@@ -301,12 +301,18 @@ def test_critic_start_reset_writes_ppos_initial_critic_and_keeps_the_previous_ac
     """critic_start='reset' with the previous start: the new task's generated critic is PPO's initial critic
     (zero biases, PPO's weight scale), its actor exactly the previous task's; earlier tasks held. Settings
     that cannot reset a generated critic are refused."""
-    from hnppo_jax.hypernet import critic_mask
+    from hnppo_jax.hypernet import critic_mask, output_layer_mask
 
     cfg = _output_config(task_start="previous", critic_start="reset")
     _check_partial_reset(cfg, critic_mask, "critic")
     assert not np.asarray(critic_mask(dataclasses.replace(cfg, critic_start="previous", generated_critic=False)
                                       .hypernet_spec)).any()
+    # With the transfer-gated start the critic is reset whichever way the gate goes; the output layer only
+    # when the previous network does not open the new door.
+    gated = _output_config(task_start="transfer-gated", critic_start="reset", transfer_threshold=0.5)
+    _check_partial_reset(gated, critic_mask, "gate keeps", transfer=0.9)
+    _check_partial_reset(gated, lambda spec: critic_mask(spec) | output_layer_mask(spec), "gate resets",
+                         transfer=0.1)
     for bad, message in (({"critic_start": "fresh"}, "critic_start must be one of"),
                          ({"generated_critic": False}, "without one"),
                          ({"task_start": "drawn"}, "not 'drawn'")):

@@ -310,7 +310,8 @@ BAD = [
     (["--carry-budget"], "set end_task_at too"),
     (["--critic-start", "reset", "--task-start", "drawn"], "not 'drawn'"),
     (["--method", "hnppo-fc", "--task-start", "previous", "--critic-start", "reset"], "without one"),
-    (["--method", "ppo", "--critic-start", "reset"], "apply to the hnppo methods"),
+    (["--method", "ppo", "--critic-start", "reset"], "--critic-start apply to the hnppo methods"),
+    (["--method", "hnppo-fresh", "--task-start", "previous", "--critic-start", "reset"], "nothing to reset"),
     (["--updates-per-task", "2,2,2,2,2,0"], "--updates-per-task must be positive"),
 ]
 
@@ -408,11 +409,14 @@ def test_findings_table_checks_each_claim_on_the_runs_that_test_it():
                                   run("hnppo-fresh", "e", 1.0, tasks=range(2))])
     text = "\n".join(rows)
     assert "| HN-PPO remembers: REM >= 0.99 | `a` (3 seeds) | 1.000 +- 0.010 | yes |" in text
-    assert "| `c` (3 seeds) | 0.900 +- 0.010 | no |" in text  # 0.9 is less than 0.1 below fc's 0.995
+    assert "| `c` (3 seeds) against `b` (0.995) | 0.900 +- 0.010 | no |" in text  # less than 0.1 below fc's
     assert "| `d` (1 seed) | 0.995 +- 0.010 | no |" in text  # this fine-tuning run did not forget
     assert "transfers nothing: FT <= 0.05 | not run |" in text  # a two-task run does not count
-    forgets = report.findings_table([run("hnppo-fc", "b", 0.995), run("hnppo-fc-beta0", "c", 0.5)])
-    assert "| `c` (3 seeds) | 0.500 +- 0.010 | yes |" in "\n".join(forgets)
+    forgets = report.findings_table([run("hnppo-fc", "b", 0.995), run("hnppo-fc", "b1", 0.9, seeds=(1,)),
+                                     run("hnppo-fc-beta0", "c", 0.5)])
+    assert "| `c` (3 seeds) against `b` (0.995) | 0.500 +- 0.010 | yes |" in "\n".join(forgets)  # the 3-seed fc
+    alone = report.findings_table([run("hnppo-fc-beta0", "c", 0.5)])
+    assert "| 0.500 +- 0.010 | no HN-PPO+fc run to compare |" in "\n".join(alone)
 
 
 def test_make_train_task_one_program_for_every_task():
@@ -609,8 +613,10 @@ def test_steps_to_level_per_seed_and_the_pace_table():
 def test_adam_flavor_only_for_hnppo_methods(capsys):
     with pytest.raises(SystemExit):
         _config("--method", "ppo", "--adam-flavor", "optax")
-    assert "--adam-flavor/--critic-lr/--head-lr/--hnet-init/--update-rule apply to the hnppo methods" \
-        in capsys.readouterr().err
+    assert "--adam-flavor apply to the hnppo methods, not ppo" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "ppo", "--adam-flavor", "optax", "--hnet-init", "bias")
+    assert "--adam-flavor/--hnet-init apply to the hnppo methods" in capsys.readouterr().err  # the flags given
     with pytest.raises(SystemExit):
         _config("--method", "ppo", "--update-rule", "output")
     assert "apply to the hnppo methods" in capsys.readouterr().err
