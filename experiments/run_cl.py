@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "default; TrainConfig.restart_every)")
     g.add_argument("--restart-below", type=float, default=None,
                    help="stall restart: the training success below which a seed restarts (default 0.01)")
+    g.add_argument("--restart-start", choices=("drawn", "previous", "previous-output-reset", "transfer-gated"),
+                   default=None, help="HN-PPO: the task start a stall restart begins with (default: --task-start's; "
+                                      "TrainConfig.restart_start)")
     g.add_argument("--end-task-at", type=float, default=None,
                    help="end a task after the first chunk in which every seed's training success is at least P "
                         "(default: off, every task runs its whole budget; TrainConfig.end_task_at)")
@@ -290,6 +293,7 @@ def build_config(args, parser):
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
             eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
             restart_every=pick(args.restart_every, 0), restart_below=pick(args.restart_below, 0.01),
+            restart_start=args.restart_start,
             end_task_at=args.end_task_at, carry_budget=bool(args.carry_budget))
     except ValueError as exc:
         parser.error(str(exc))

@@ -523,6 +523,10 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     on = {} if layout is None else {"layout": layout}
     # The task scheduling (restart, early end) shapes no program: every study shares the compiled programs.
     progs = agent_programs(config.without_schedule(), **on)
+    # A stall restart begins with its own task start (TrainConfig.restart_start), or the study's.
+    restart_config = config if config.restart_start is None else dataclasses.replace(
+        config, hnppo=dataclasses.replace(config.hnppo, task_start=config.restart_start))
+    restart_progs = progs if restart_config is config else agent_programs(restart_config.without_schedule(), **on)
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
     evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)
@@ -635,7 +639,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 stalled = np.asarray([curve["train_success"][s][-1] < config.restart_below for s in range(n_seeds)])
                 if stalled.any():
                     attempt = (c + 1) // config.restart_every
-                    again, _ = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, attempt=attempt)
+                    again, _ = begin_task(restart_config, restart_progs, reset_envs, seeds_arr, agents, pos, task,
+                                          attempt=attempt)
                     chosen = place(jnp.asarray(stalled), layout)
                     carry = select_seeds(chosen, again, carry)
                     good = select_seeds(chosen, (again.agent, again.reward_norm), good)

@@ -51,7 +51,7 @@ FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
 
 
 # TrainConfig fields that only schedule chunks on the host (which task, when to restart or end it).
-SCHEDULE_FIELDS = ("restart_every", "restart_below", "end_task_at", "carry_budget")
+SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_start", "end_task_at", "carry_budget")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +82,13 @@ class TrainConfig:
     does (``python -m experiments.discovery``). On the pull doors that rate is flat, and the restart study
     found them in none of 18 attempts (README, "When the lever doors are found"): it stays off in the
     presets. The decision reads only the training rollouts (never the held-out evaluation).
+    ``restart_start`` (HN methods; None: the study's own ``hnppo.task_start``): the task start a restarted
+    attempt begins with. Why: the start that keeps the previous network's motion finds a door that opens
+    the same way (a lever-pull door after the pull doors: 6 of 9 seeds, 5 by chunk 3, in the three
+    previous-start studies) and misses one that opens the other way (the push doors after them: 0 of 12),
+    while the output-layer reset does the opposite (3 of 9 on the first lever-pull door, none by chunk 3;
+    the push doors in most seeds). Beginning with one and restarting a stalled attempt with the other needs
+    no knowledge of which way the door opens.
 
     ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
     extension. A task ends after the first chunk in which every seed's training success is at least
@@ -112,6 +119,7 @@ class TrainConfig:
     noise_correlation: float = 0.0
     restart_every: int = 0
     restart_below: float = 0.01
+    restart_start: str | None = None
     end_task_at: float | None = None
     carry_budget: bool = False
 
@@ -156,6 +164,16 @@ class TrainConfig:
         if self.carry_budget and self.end_task_at is None:
             raise ValueError("carry_budget passes on the chunks a task leaves unspent, and only end_task_at "
                              "ends a task early: set end_task_at too")
+        if self.restart_start is not None:
+            from hnppo_jax.hnppo import TASK_STARTS
+
+            if self.restart_start not in TASK_STARTS:
+                raise ValueError(f"restart_start must be one of {TASK_STARTS} or None, got {self.restart_start!r}")
+            if not self.is_hn or self.method == "hnppo-fresh":
+                raise ValueError(f"restart_start chooses an HN-PPO task start; {self.method} has none to choose")
+            if not self.restart_every:
+                raise ValueError("restart_start is the start of a stall restart: set restart_every too")
+            dataclasses.replace(self.hnppo, task_start=self.restart_start)  # HNPPOConfig's own checks of the pair
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:

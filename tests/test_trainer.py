@@ -305,6 +305,10 @@ BAD = [
     (["--restart-below", "1.5"], "restart_below must be a training success rate in [0, 1]"),
     (["--updates-per-task", "2,2"], "expected one value or 6"),
     (["--updates-per-task", "2,2,x,2,2,2"], "expected an int or 6 comma-separated ints"),
+    (["--restart-start", "previous"], "set restart_every too"),
+    (["--method", "ppo", "--restart-every", "2", "--restart-start", "previous"], "ppo has none to choose"),
+    (["--restart-every", "2", "--restart-start", "drawn", "--task-start", "previous", "--critic-start", "reset"],
+     "not 'drawn'"),
     (["--end-task-at", "0"], "end_task_at must be a training success rate in (0, 1]"),
     (["--end-task-at", "1.5"], "end_task_at must be a training success rate in (0, 1]"),
     (["--carry-budget"], "set end_task_at too"),
@@ -1008,6 +1012,15 @@ def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_sta
         assert first["reward"][s][0] == restarted["reward"][s][0]
     assert any(first["reward"][s][1] != restarted["reward"][s][1] for s in range(2))
     assert always["env_steps"] == plain["env_steps"]  # a restart spends the task's own budget
+    # --restart-start: the restarted attempt begins with another task start (task 0 has no previous network,
+    # so only task 1 can differ, and only after its restart).
+    other = tmp_path / "other-start"
+    _run(other, "hnppo", "--restart-every", "1", "--restart-below", "1", "--restart-start", "previous-output-reset")
+    other = _load(other)
+    assert other["restarts"] == always["restarts"] and other["curves"][0] == always["curves"][0]
+    for s in range(2):
+        assert other["curves"][1]["reward"][s][0] == always["curves"][1]["reward"][s][0]
+    assert any(other["curves"][1]["reward"][s][1] != always["curves"][1]["reward"][s][1] for s in range(2))
     budgets = tmp_path / "budgets"
     _run(budgets, "ppo", "--updates-per-task", "2,4,2,2,2,2")
     got = _load(budgets)
