@@ -85,7 +85,7 @@ class TrainConfig:
     ``restart_start`` (HN methods; None: the study's own ``hnppo.task_start``): the task start a restarted
     attempt begins with. Why: the start that keeps the previous network's motion finds a door that opens
     the same way (a lever-pull door after the pull doors: 6 of 9 seeds, 5 by chunk 3, in the three
-    previous-start studies) and mostly misses one that opens the other way (the push doors after them: 1 of
+    previous-start studies) and mostly misses one that opens the other way (the push doors after them: 2 of
     16 attempts that did not transfer),
     while the output-layer reset does the opposite (3 of 9 on the first lever-pull door, none by chunk 3;
     the push doors in most seeds). Beginning with one and restarting a stalled attempt with the other needs
