@@ -2,13 +2,16 @@
 
     python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4]
                                            [--mean-bound-coef C] [--noise-correlation RHO] [--ent-coef C]
-                                           [--out F]
+                                           [--attempts 0,1,2] [--out F]
 
 Loads ``RUN_DIR/checkpoints/after_task_<K>`` (every seed of the study), starts the task at position K + 1
 with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network;
 ``previous-output-reset``: that network with the actor's output layer at PPO's init;
 ``hnppo.HNPPOConfig.task_start``) and trains ``--chunks`` evaluation periods with the study's settings,
 printing each period's held-out success per seed and, at the end, the earlier tasks' success (held or not).
+``--attempts``: the task's keys (0: the study's own; K > 0: those of stall restart K,
+``TrainConfig.restart_every``), each attempt trained from the same checkpoint and start, so one probe tells
+whether another draw of the rollouts' noise, not another start, finds what the first draw missed.
 A probe for one hypothesis at a time, not a study: nothing is written into RUN_DIR; ``--out`` writes the JSON.
 """
 
@@ -33,8 +36,16 @@ def main(argv=None):
                    help="replace the study's TrainConfig.noise_correlation (AR(1) exploration noise) for the probed task")
     p.add_argument("--ent-coef", type=float, default=None,
                    help="replace the study's PPOLossConfig.ent_coef (entropy bonus) for the probed task")
+    p.add_argument("--attempts", default="0",
+                   help="comma-separated key attempts: 0 the study's task keys, K > 0 stall restart K's (default 0)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
+    try:
+        attempts = [int(a) for a in args.attempts.split(",")]
+    except ValueError:
+        attempts = None
+    if not attempts or any(a < 0 for a in attempts) or len(set(attempts)) != len(attempts):
+        p.error(f"--attempts must be distinct integers >= 0 separated by commas, got {args.attempts!r}")
     if args.mean_bound_coef is not None and not args.mean_bound_coef >= 0:
         p.error(f"--mean-bound-coef must be >= 0, got {args.mean_bound_coef}")
     study_path = args.run_dir / "study.json"
@@ -89,28 +100,35 @@ def main(argv=None):
     if gated != was_gated:
         agents = agents.replace(start_transfer=jnp.full((len(seeds_arr),), -1.0, jnp.float32) if gated else None)
     task = tasks[pos]
-    carry, slot = study_lib.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
-    curve = []
-    start_eval = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))["success"]
-    print(f"task {task} start ({args.task_start}): success {np.round(start_eval, 3).tolist()}", flush=True)
-    for c in range(args.chunks):
-        carry, m = chunk(carry, slot, task)
-        ev = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))
-        steps = (c + 1) * config.eval_every * config.batch_size
-        curve.append({"env_steps": steps, "success": np.asarray(ev["success"]).tolist(),
-                      "train_success": np.asarray(jax.device_get(m["train_success"])).mean(1).tolist()})
-        print(f"task {task} {steps} steps: success {np.round(ev['success'], 3).tolist()} "
-              f"train {np.round(curve[-1]['train_success'], 3).tolist()}", flush=True)
-    held = {}
-    for q in range(pos):
-        ev = jax.device_get(evaluate(progs["actor"](carry.agent, q), tasks[q]))
-        held[str(tasks[q])] = np.asarray(ev["success"]).tolist()
-    print(f"earlier tasks after the probe: {json.dumps(held)}")
+    runs = []
+    for attempt in attempts:
+        carry, slot = study_lib.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, attempt=attempt)
+        curve = []
+        start_eval = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))["success"]
+        print(f"task {task} attempt {attempt} start ({args.task_start}): success {np.round(start_eval, 3).tolist()}",
+              flush=True)
+        for c in range(args.chunks):
+            carry, m = chunk(carry, slot, task)
+            ev = jax.device_get(evaluate(progs["actor"](carry.agent, slot), task))
+            steps = (c + 1) * config.eval_every * config.batch_size
+            curve.append({"env_steps": steps, "success": np.asarray(ev["success"]).tolist(),
+                          "train_success": np.asarray(jax.device_get(m["train_success"])).mean(1).tolist(),
+                          "reward": np.asarray(jax.device_get(m["reward"])).mean(1).tolist()})
+            print(f"task {task} attempt {attempt} {steps} steps: success {np.round(ev['success'], 3).tolist()} "
+                  f"train {np.round(curve[-1]['train_success'], 3).tolist()}", flush=True)
+        held = {}
+        for q in range(pos):
+            ev = jax.device_get(evaluate(progs["actor"](carry.agent, q), tasks[q]))
+            held[str(tasks[q])] = np.asarray(ev["success"]).tolist()
+        print(f"attempt {attempt}: earlier tasks after the probe: {json.dumps(held)}")
+        runs.append({"attempt": attempt, "start_success": np.asarray(start_eval).tolist(), "curve": curve,
+                     "earlier_tasks_success": held})
     out = {"run_dir": str(args.run_dir), "after_task": args.after_task, "task": task, "task_start": args.task_start,
            "mean_bound_coef": config.hnppo.loss.mean_bound_coef, "noise_correlation": config.noise_correlation,
            "ent_coef": config.hnppo.loss.ent_coef,
-           "seeds": study["seeds"], "start_success": np.asarray(start_eval).tolist(), "curve": curve,
-           "earlier_tasks_success": held}
+           "seeds": study["seeds"], **runs[0]}
+    if len(runs) > 1:  # the first attempt's fields stay at the top, as one-attempt probes wrote them
+        out["attempts"] = runs
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=1))

@@ -584,6 +584,27 @@ def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
     with pytest.raises(SystemExit):
         probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous"])
     assert "is not a finished checkpoint" in capsys.readouterr().err
+    for bad in ("1,x", "-1", "1,1", ""):
+        with pytest.raises(SystemExit):
+            probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous", "--attempts", bad])
+        assert "--attempts must be distinct integers >= 0" in capsys.readouterr().err
+
+
+def test_probe_attempt_0_repeats_the_study_and_a_restart_attempt_draws_other_keys(runs, tmp_path):
+    from experiments import probe_task_start
+
+    _, outs = runs
+    r = _load(outs["hnppo"])
+    probe = probe_task_start.main([str(outs["hnppo"]), "--after-task", "0", "--task-start", "drawn",
+                                   "--attempts", "0,1", "--chunks", "1", "--out", str(tmp_path / "probe.json")])
+    assert json.loads((tmp_path / "probe.json").read_text()) == probe
+    first, again = probe["attempts"]
+    assert (first["attempt"], again["attempt"]) == (0, 1) and probe["curve"] == first["curve"]
+    # The smoke study's chunk is 1 update, so its task-1 curve point 0 is what attempt 0 must repeat.
+    study_reward = [r["curves"][1]["reward"][s][0] for s in range(2)]
+    assert first["curve"][0]["reward"] == pytest.approx(study_reward, rel=1e-6)
+    assert first["curve"][0]["success"] == [r["curves"][1]["success"][s][0] for s in range(2)]
+    assert not np.allclose(again["curve"][0]["reward"], study_reward)
 
 
 def test_probe_task_start_refuses_a_bad_noise_correlation(runs, capsys):
