@@ -24,10 +24,12 @@ from pathlib import Path
 
 
 def main(argv=None):
+    from hnppo_jax.hnppo import TASK_STARTS
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
     p.add_argument("--after-task", type=int, required=True, help="the checkpoint's task position K")
-    p.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset", "transfer-gated"),
+    p.add_argument("--task-start", choices=TASK_STARTS,
                    required=True)
     p.add_argument("--chunks", type=int, default=4)
     p.add_argument("--mean-bound-coef", type=float, default=None,

@@ -38,6 +38,7 @@ from pathlib import Path
 
 
 from experiments.presets import PRESETS
+from hnppo_jax.hnppo import CRITIC_STARTS, TASK_STARTS
 
 METHOD_CHOICES = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
 
@@ -119,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "default; TrainConfig.restart_every)")
     g.add_argument("--restart-below", type=float, default=None,
                    help="stall restart: the training success below which a seed restarts (default 0.01)")
-    g.add_argument("--restart-start", choices=("drawn", "previous", "previous-output-reset", "transfer-gated"),
+    g.add_argument("--restart-start", choices=TASK_STARTS,
                    default=None, help="HN-PPO: the task start a stall restart begins with (default: --task-start's; "
                                       "TrainConfig.restart_start)")
     g.add_argument("--end-task-at", type=float, default=None,
@@ -149,13 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "tasks held; hnppo_jax/head_step.py)")
     g.add_argument("--value-loss", choices=("max", "clipped_mse"), default=None,
                    help="value loss: max (PPO's) or clipped_mse (the HN-PPO reference's)")
-    g.add_argument("--task-start", choices=("drawn", "previous", "previous-output-reset", "transfer-gated"), default=None,
+    g.add_argument("--task-start", choices=TASK_STARTS, default=None,
                    help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
                         "the reference), at the previous task's network (previous; head solve, earlier tasks held), there "
                         "with the actor's output layer at PPO's init (previous-output-reset), or, per seed, previous "
                         "when that network already opens the new door on training worlds, else the output reset "
                         "(transfer-gated)")
-    g.add_argument("--critic-start", choices=("previous", "reset"), default=None,
+    g.add_argument("--critic-start", choices=CRITIC_STARTS, default=None,
                    help="HN-PPO with a generated critic and a task start other than drawn: a new task's critic "
                         "starts at the previous task's (previous, the default) or at PPO's initial critic "
                         "(reset; HNPPOConfig.critic_start)")
