@@ -2,7 +2,7 @@
 
     python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4]
                                            [--mean-bound-coef C] [--noise-correlation RHO] [--ent-coef C]
-                                           [--attempts 0,1,2] [--out F]
+                                           [--attempts 0,1,2] [--task T] [--out F]
 
 Loads ``RUN_DIR/checkpoints/after_task_<K>`` (every seed of the study), starts the task at position K + 1
 with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previous task's generated network;
@@ -12,6 +12,8 @@ printing each period's held-out success per seed and, at the end, the earlier ta
 ``--attempts``: the task's keys (0: the study's own; K > 0: those of stall restart K,
 ``TrainConfig.restart_every``), each attempt trained from the same checkpoint and start, so one probe tells
 whether another draw of the rollouts' noise, not another start, finds what the first draw missed.
+``--task T``: train task T at position K + 1 instead of the study's next task (with the ``previous`` start,
+T from task K's network: e.g. a lever door from an earlier pull door than the study's previous one).
 A probe for one hypothesis at a time, not a study: nothing is written into RUN_DIR; ``--out`` writes the JSON.
 """
 
@@ -40,8 +42,14 @@ def main(argv=None):
                    help="replace the study's PPOLossConfig.ent_coef (entropy bonus) for the probed task")
     p.add_argument("--attempts", default="0",
                    help="comma-separated key attempts: 0 the study's task keys, K > 0 stall restart K's (default 0)")
+    p.add_argument("--task", type=int, default=None,
+                   help="the task id to train at position K + 1 (default: the study's next task)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
+    from door_mjx.tasks import NUM_TASKS
+
+    if args.task is not None and not 0 <= args.task < NUM_TASKS:
+        p.error(f"--task must be a task id in [0, {NUM_TASKS}), got {args.task}")
     try:
         attempts = [int(a) for a in args.attempts.split(",")]
     except ValueError:
@@ -65,6 +73,9 @@ def main(argv=None):
         p.error(f"the study has no task after position {args.after_task}")
     if args.chunks < 1:
         p.error(f"--chunks must be >= 1, got {args.chunks}")
+    task = tasks[pos] if args.task is None else args.task
+    if task in tasks[:pos]:
+        p.error(f"task {task} was trained before position {pos}; a probe trains a new task")
 
     import jax
     import jax.numpy as jnp
@@ -101,7 +112,6 @@ def main(argv=None):
     agents, _, _ = study_lib.load_checkpoint(ck, agents, own["actor"](agents, 0))
     if gated != was_gated:
         agents = agents.replace(start_transfer=jnp.full((len(seeds_arr),), -1.0, jnp.float32) if gated else None)
-    task = tasks[pos]
     runs = []
     for attempt in attempts:
         carry, slot = study_lib.begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, attempt=attempt)

@@ -588,12 +588,18 @@ def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
         with pytest.raises(SystemExit):
             probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous", "--attempts", bad])
         assert "--attempts must be distinct integers >= 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous", "--task", "6"])
+    assert "--task must be a task id in [0, 6)" in capsys.readouterr().err
 
 
-def test_probe_attempt_0_repeats_the_study_and_a_restart_attempt_draws_other_keys(runs, tmp_path):
+def test_probe_attempt_0_repeats_the_study_and_a_restart_attempt_draws_other_keys(runs, tmp_path, capsys):
     from experiments import probe_task_start
 
     _, outs = runs
+    with pytest.raises(SystemExit):
+        probe_task_start.main([str(outs["hnppo"]), "--after-task", "0", "--task-start", "drawn", "--task", "0"])
+    assert "task 0 was trained before position 1" in capsys.readouterr().err
     r = _load(outs["hnppo"])
     probe = probe_task_start.main([str(outs["hnppo"]), "--after-task", "0", "--task-start", "drawn",
                                    "--attempts", "0,1", "--chunks", "1", "--out", str(tmp_path / "probe.json")])
@@ -605,6 +611,10 @@ def test_probe_attempt_0_repeats_the_study_and_a_restart_attempt_draws_other_key
     assert first["curve"][0]["reward"] == pytest.approx(study_reward, rel=1e-6)
     assert first["curve"][0]["success"] == [r["curves"][1]["success"][s][0] for s in range(2)]
     assert not np.allclose(again["curve"][0]["reward"], study_reward)
+    other = probe_task_start.main([str(outs["hnppo"]), "--after-task", "0", "--task-start", "drawn", "--task", "2",
+                                   "--chunks", "1"])
+    assert other["task"] == 2 and list(other["earlier_tasks_success"]) == ["0"] and "attempts" not in other
+    assert not np.allclose(other["curve"][0]["reward"], study_reward)
 
 
 def test_probe_task_start_refuses_a_bad_noise_correlation(runs, capsys):
