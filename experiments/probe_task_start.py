@@ -42,6 +42,8 @@ def main(argv=None):
                    help="replace the study's PPOLossConfig.ent_coef (entropy bonus) for the probed task")
     p.add_argument("--attempts", default="0",
                    help="comma-separated key attempts: 0 the study's task keys, K > 0 stall restart K's (default 0)")
+    p.add_argument("--start-keep", type=float, default=None,
+                   help="replace the study's HNPPOConfig.start_keep (the previous-shrink-perturb start)")
     p.add_argument("--task", type=int, default=None,
                    help="the task id to train at position K + 1 (default: the study's next task)")
     p.add_argument("--out", type=Path, default=None)
@@ -87,7 +89,11 @@ def main(argv=None):
     # The study's own config, rebuilt from its recorded fields, with the task start replaced.
     config = study_lib.config_from_study(study)
     study_config = config
-    hn = dataclasses.replace(config.hnppo, task_start=args.task_start)
+    try:
+        hn = dataclasses.replace(config.hnppo, task_start=args.task_start, start_keep=(
+            config.hnppo.start_keep if args.start_keep is None else args.start_keep))
+    except ValueError as exc:
+        p.error(str(exc))
     loss_overrides = {k: v for k, v in (("mean_bound_coef", args.mean_bound_coef), ("ent_coef", args.ent_coef))
                       if v is not None}
     if loss_overrides:
@@ -137,7 +143,7 @@ def main(argv=None):
                      "earlier_tasks_success": held})
     out = {"run_dir": str(args.run_dir), "after_task": args.after_task, "task": task, "task_start": args.task_start,
            "mean_bound_coef": config.hnppo.loss.mean_bound_coef, "noise_correlation": config.noise_correlation,
-           "ent_coef": config.hnppo.loss.ent_coef,
+           "ent_coef": config.hnppo.loss.ent_coef, "start_keep": config.hnppo.start_keep,
            "seeds": study["seeds"], **runs[0]}
     if len(runs) > 1:  # the first attempt's fields stay at the top, as one-attempt probes wrote them
         out["attempts"] = runs

@@ -153,13 +153,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--task-start", choices=TASK_STARTS, default=None,
                    help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
                         "the reference), at the previous task's network (previous; head solve, earlier tasks held), there "
-                        "with the actor's output layer at PPO's init (previous-output-reset), or, per seed, previous "
+                        "with the actor's output layer at PPO's init (previous-output-reset), the previous actor shrunk "
+                        "toward a fresh init by --start-keep (previous-shrink-perturb), or, per seed, previous "
                         "when that network already opens the new door on training worlds, else the output reset "
                         "(transfer-gated)")
     g.add_argument("--critic-start", choices=CRITIC_STARTS, default=None,
                    help="HN-PPO with a generated critic and a task start other than drawn: a new task's critic "
                         "starts at the previous task's (previous, the default) or at PPO's initial critic "
                         "(reset; HNPPOConfig.critic_start)")
+    g.add_argument("--start-keep", type=float, default=None,
+                   help="previous-shrink-perturb start (--task-start or --restart-start): the previous actor's "
+                        "share, the rest a fresh PPO init draw (default 0.5; HNPPOConfig.start_keep)")
     g.add_argument("--transfer-threshold", type=float, default=None,
                    help="transfer-gated start: the previous network's success on the new task (fresh training "
                         "worlds) at or above which it is kept (default 0.5)")
@@ -256,7 +260,7 @@ def build_config(args, parser):
                    "--update-rule": args.update_rule, "--head-bias-lr": args.head_bias_lr,
                    "--hidden-lr": args.hidden_lr, "--embedding-lr": args.embedding_lr,
                    "--task-start": args.task_start, "--transfer-threshold": args.transfer_threshold,
-                   "--critic-start": args.critic_start}
+                   "--critic-start": args.critic_start, "--start-keep": args.start_keep}
         given = [flag for flag, v in hn_only.items() if v is not None]
         if method not in HN_METHODS and given:
             parser.error(f"{'/'.join(given)} apply to the hnppo methods, not {method}")
@@ -273,9 +277,13 @@ def build_config(args, parser):
             task_start=pick(args.task_start, hn_default.task_start),
             critic_start=pick(args.critic_start, hn_default.critic_start),
             transfer_threshold=pick(args.transfer_threshold, hn_default.transfer_threshold),
+            start_keep=pick(args.start_keep, hn_default.start_keep),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
             parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
+        if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, args.restart_start):
+            parser.error("--start-keep applies to the previous-shrink-perturb start (--task-start or "
+                         f"--restart-start), not {hn.task_start!r}")
         ppo_loss = dataclasses.replace(
             ppo_default.loss, clip_eps=pick(args.clip, ppo_default.loss.clip_eps),
             ent_coef=pick(args.ent_coef, ppo_default.loss.ent_coef),

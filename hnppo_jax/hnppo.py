@@ -41,7 +41,7 @@ LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
 HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
 
 UPDATE_RULES = ("paper", "output")
-TASK_STARTS = ("drawn", "previous", "previous-output-reset", "transfer-gated")
+TASK_STARTS = ("drawn", "previous", "previous-output-reset", "previous-shrink-perturb", "transfer-gated")
 CRITIC_STARTS = ("previous", "reset")
 
 
@@ -80,6 +80,14 @@ class HNPPOConfig:
     (the last-layer reset of Nikishin et al. 2022, "The Primacy Bias in Deep RL"). Why: after the pull
     doors, policies started at the previous network keep pulling on the push doors (x-slide mean +1.7 to
     +2.1, past the action box, docs/RESULTS.md), where the door only opens when pushed.
+    ``previous-shrink-perturb``: the previous task's actor shrunk toward a fresh PPO init,
+    ``start_keep * previous + (1 - start_keep) * init`` with a new init draw per task (every actor number:
+    hidden layers, mean layer, log-std), the warm start of Ash & Adams 2020 ("On Warm-Starting Neural
+    Network Training", their shrink-and-perturb in its interpolation form). Why: the lever doors' misses
+    are the start network's, not the rollout noise's: from a seed's task-1 network, four key draws found
+    the first lever-pull door 4/4 for two seeds and 0/4 for the third, and that seed's task-0 network
+    missed it too (docs/runs/probe-attempts); the output reset keeps every hidden feature and found it in
+    3/9. This start moves every layer part of the way back, keeping the direction of the previous network.
     ``transfer-gated``: per seed, ``previous`` when the previous task's network already opens the new task
     (its deterministic success on ``transfer_worlds`` fresh training-distribution worlds of the new task is
     at least ``transfer_threshold``), else ``previous-output-reset``. Why: each of the two wins where the
@@ -123,6 +131,7 @@ class HNPPOConfig:
     critic_start: str = "previous"
     transfer_threshold: float = 0.5
     transfer_worlds: int = 32
+    start_keep: float = 0.5
 
     def __post_init__(self):
         if not isinstance(self.network, NetworkSpec):
@@ -165,6 +174,10 @@ class HNPPOConfig:
                              f"got {self.transfer_threshold!r}")
         if isinstance(self.transfer_worlds, bool) or not isinstance(self.transfer_worlds, int) or self.transfer_worlds < 1:
             raise ValueError(f"HNPPOConfig.transfer_worlds must be a positive int, got {self.transfer_worlds!r}")
+        if isinstance(self.start_keep, bool) or not (
+                isinstance(self.start_keep, (int, float)) and 0.0 < self.start_keep < 1.0):
+            raise ValueError(f"HNPPOConfig.start_keep (the previous network's share in the shrink-and-perturb "
+                             f"start) must be in (0, 1), got {self.start_keep!r}")
         group_rates = (self.head_lr, self.head_bias_lr, self.hidden_lr, self.embedding_lr)
         if self.update_rule == "output" and any(v is not None for v in group_rates):
             raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
@@ -333,7 +346,8 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
                        reset_output: jax.Array | bool = False) -> Params:
     """The head changed (smallest change) so that task ``task_id`` generates the previous task's recorded
     network (with ``reset_output``, a bool or traced flag: its actor output layer at PPO's init, drawn from
-    ``key``; with ``config.critic_start="reset"``: its critic at PPO's init, from the same draw) while every
+    ``key``; with ``task_start="previous-shrink-perturb"``: its actor interpolated toward that draw by
+    ``start_keep``; with ``config.critic_start="reset"``: its critic at PPO's init, from the same draw) while every
     earlier task keeps its own; unchanged for task 0."""
     kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
     features = last_hidden(theta, embeddings)
@@ -343,12 +357,17 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     current = slots == task_id
     previous = targets[jnp.maximum(task_id - 1, 0)]
     reset_critic = config.critic_start == "reset"
-    if reset_critic or not (isinstance(reset_output, bool) and not reset_output):
+    shrink = config.task_start == "previous-shrink-perturb"
+    if reset_critic or shrink or not (isinstance(reset_output, bool) and not reset_output):
         spec = config.hypernet_spec
         fresh = ppo_init_flat(jax.random.PRNGKey(0) if key is None else key, spec)
+        critic = critic_mask(spec)
+        if shrink:
+            keep = config.start_keep
+            previous = jnp.where(critic, previous, keep * previous + (1.0 - keep) * fresh)
         reset = output_layer_mask(spec) & reset_output
         if reset_critic:
-            reset = reset | critic_mask(spec)
+            reset = reset | critic
         previous = jnp.where(reset, fresh, previous)
     desired = jnp.where(earlier[:, None], targets - outputs, 0.0)
     desired = jnp.where(current[:, None], (previous - outputs[task_id])[None, :], desired)

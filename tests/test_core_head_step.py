@@ -320,6 +320,33 @@ def test_critic_start_reset_writes_ppos_initial_critic_and_keeps_the_previous_ac
             dataclasses.replace(cfg, **bad)
 
 
+@pytest.mark.parametrize("critic_start", ["previous", "reset"])
+def test_task_start_shrink_perturb_interpolates_the_actor_toward_a_fresh_init(critic_start):
+    """previous-shrink-perturb: task 2's generated actor is start_keep * task 1's + (1 - start_keep) * the
+    start's PPO init draw (every actor number); its critic task 1's (or the init with the critic reset);
+    tasks 0 and 1 held. Keeps outside (0, 1) are refused."""
+    from hnppo_jax.hypernet import critic_mask, ppo_init_flat
+
+    cfg = _output_config(task_start="previous-shrink-perturb", start_keep=0.7, critic_start=critic_start)
+    step = jax.jit(make_update_step(cfg))
+    start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg))
+    spec = cfg.hypernet_spec
+    state = _two_tasks_then_the_third(cfg, step, start, batch_seed=60)
+    outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
+    targets = np.asarray(state.targets)
+    # start_task's draw for the task started with PRNGKey(3) (its fold_in(critic_key, 1))
+    fresh = np.asarray(ppo_init_flat(jax.random.fold_in(jax.random.split(jax.random.PRNGKey(3))[1], 1), spec))
+    critic = np.asarray(critic_mask(spec))
+    np.testing.assert_allclose(outs[2][~critic], 0.7 * targets[1][~critic] + 0.3 * fresh[~critic], atol=2e-5)
+    np.testing.assert_allclose(outs[2][critic], (targets[1] if critic_start == "previous" else fresh)[critic],
+                               atol=2e-5)
+    assert np.max(np.abs(outs[2][~critic] - targets[1][~critic])) > 1e-3  # moved off task 1's actor
+    np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)
+    for bad in (0.0, 1.0, True, -0.5):
+        with pytest.raises(ValueError, match="start_keep"):
+            dataclasses.replace(cfg, start_keep=bad)
+
+
 # ------------------------------------------------------------ the head session (one rollout's steps)
 
 

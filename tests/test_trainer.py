@@ -665,6 +665,14 @@ def test_adam_flavor_only_for_hnppo_methods(capsys):
         _config("--method", "ppo-finetune", "--task-start", "previous")
     assert "apply to the hnppo methods" in capsys.readouterr().err
     assert _config("--method", "hnppo", "--task-start", "previous").hnppo.task_start == "previous"
+    assert _config("--method", "hnppo", "--task-start", "previous-shrink-perturb",
+                   "--start-keep", "0.8").hnppo.start_keep == 0.8
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--task-start", "previous", "--start-keep", "0.8")
+    assert "--start-keep applies to the previous-shrink-perturb start" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--task-start", "previous-shrink-perturb", "--start-keep", "1")
+    assert "start_keep" in capsys.readouterr().err
     assert _config("--method", "hnppo", "--value-loss", "clipped_mse").hnppo.loss.value_loss == "clipped_mse"
     assert _config("--method", "hnppo", "--mean-bound-coef", "0.5").hnppo.loss.mean_bound_coef == 0.5
     assert _config("--method", "ppo", "--mean-bound-coef", "0.5").ppo.loss.mean_bound_coef == 0.5
