@@ -123,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--restart-start", choices=TASK_STARTS,
                    default=None, help="HN-PPO: the task start a stall restart begins with (default: --task-start's; "
                                       "TrainConfig.restart_start)")
+    g.add_argument("--restart-source", choices=("previous", "earlier"), default=None,
+                   help="HN-PPO: the network a stall restart starts from: the previous task's (previous, the "
+                        "default) or, restart K at task position p, position (p - 1 - K) mod p's, every earlier "
+                        "task's in turn (earlier; TrainConfig.restart_source)")
     g.add_argument("--end-task-at", type=float, default=None,
                    help="end a task after the first chunk in which every seed's training success is at least P "
                         "(default: off, every task runs its whole budget; TrainConfig.end_task_at)")
@@ -302,7 +306,7 @@ def build_config(args, parser):
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
             eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
             restart_every=pick(args.restart_every, 0), restart_below=pick(args.restart_below, 0.01),
-            restart_start=args.restart_start,
+            restart_start=args.restart_start, restart_source=pick(args.restart_source, "previous"),
             end_task_at=args.end_task_at, carry_budget=bool(args.carry_budget))
     except ValueError as exc:
         parser.error(str(exc))

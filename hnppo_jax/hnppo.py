@@ -292,14 +292,16 @@ def _theta_opt_init(opts: HNPPOOptimizers, theta: Params, config: HNPPOConfig) -
 
 
 def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, config: HNPPOConfig,
-               transfer: jax.Array | float | None = None) -> HNPPOState:
+               transfer: jax.Array | float | None = None, source: jax.Array | int | None = None) -> HNPPOState:
     """Begin task ``task_id`` (traced or concrete int).
 
     Draws that task's embedding N(0, 1) unless the slot already holds one (e.g. revisiting a task), records
     the targets h(e_t, theta) for every t < task_id, restarts all optimizer states and re-initializes the
     fresh critic (orthogonal, gain sqrt(2)). ``transfer`` (``task_start="transfer-gated"`` only, required
     there): the previous task's network's success on this task (traced scalar); at least
-    ``config.transfer_threshold`` keeps that network, below it resets its output layer.
+    ``config.transfer_threshold`` keeps that network, below it resets its output layer. ``source`` (a task
+    start other than ``drawn``; None: ``task_id - 1``): the earlier task whose recorded network the new task
+    starts from (``TrainConfig.restart_source``).
     """
     if isinstance(task_id, int) and not 0 <= task_id < config.max_tasks:
         raise ValueError(f"start_task: task_id must be in [0, {config.max_tasks}), got {task_id}")
@@ -309,6 +311,10 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
                          "(train.make_agent measures it)")
     if not gated and transfer is not None:
         raise ValueError(f"start_task: transfer applies only to task_start='transfer-gated', not {config.task_start!r}")
+    if source is not None and config.task_start == "drawn":
+        raise ValueError("start_task: source is the earlier network a start begins at; 'drawn' begins at none")
+    if isinstance(source, int) and isinstance(task_id, int) and task_id > 0 and not 0 <= source < task_id:
+        raise ValueError(f"start_task: source must be an earlier task in [0, {task_id}), got {source}")
     spec = config.hypernet_spec
     opts = make_optimizers(config)
     task_id = jnp.asarray(task_id, jnp.int32)
@@ -325,7 +331,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         else:
             reset_output = config.task_start == "previous-output-reset"
         theta = _start_at_previous(theta, embeddings, targets, task_id, config,
-                                   key=jax.random.fold_in(critic_key, 1), reset_output=reset_output)
+                                   key=jax.random.fold_in(critic_key, 1), reset_output=reset_output, source=source)
     critic = None if config.generated_critic else init_critic(critic_key, config.network)
     return state.replace(
         start_transfer=transfer if gated else state.start_transfer,
@@ -343,19 +349,21 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
 
 def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array, task_id: jax.Array,
                        config: HNPPOConfig, key: jax.Array | None = None,
-                       reset_output: jax.Array | bool = False) -> Params:
+                       reset_output: jax.Array | bool = False, source: jax.Array | int | None = None) -> Params:
     """The head changed (smallest change) so that task ``task_id`` generates the previous task's recorded
     network (with ``reset_output``, a bool or traced flag: its actor output layer at PPO's init, drawn from
     ``key``; with ``task_start="previous-shrink-perturb"``: its actor interpolated toward that draw by
     ``start_keep``; with ``config.critic_start="reset"``: its critic at PPO's init, from the same draw) while every
-    earlier task keeps its own; unchanged for task 0."""
+    earlier task keeps its own; unchanged for task 0. ``source`` (None: ``task_id - 1``): the earlier task
+    whose recorded network stands in for the previous task's (clipped into ``[0, task_id - 1]``)."""
     kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
     features = last_hidden(theta, embeddings)
     outputs = features @ kernel + bias
     slots = jnp.arange(embeddings.shape[0])
     earlier = slots < task_id
     current = slots == task_id
-    previous = targets[jnp.maximum(task_id - 1, 0)]
+    last = jnp.maximum(task_id - 1, 0)
+    previous = targets[last if source is None else jnp.clip(jnp.asarray(source, jnp.int32), 0, last)]
     reset_critic = config.critic_start == "reset"
     shrink = config.task_start == "previous-shrink-perturb"
     if reset_critic or shrink or not (isinstance(reset_output, bool) and not reset_output):

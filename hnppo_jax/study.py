@@ -155,9 +155,11 @@ def agent_programs(config, layout=None):
     restart_keys = seed_program(lambda seed, task, attempt: train.split_task_key(
         train.restart_key(train.task_key(train.seed_key(seed), task), attempt)), (0, None, None), layout)
     begin = seed_program(agent.begin, (0, None, 0, None), layout)
+    begin_from = seed_program(agent.begin, (0, None, 0, None, None), layout)  # a chosen source slot
     actor = seed_program(lambda s, slot: agent.params(s, slot)[0], (0, None), layout)
     reward_norm = seed_program(lambda seed: train.reward_normalizer_init(config.num_envs), (0,), layout)
-    return {"init": init, "keys": keys, "restart_keys": restart_keys, "begin": begin, "actor": actor,
+    return {"init": init, "keys": keys, "restart_keys": restart_keys, "begin": begin, "begin_from": begin_from,
+            "actor": actor,
             "reward_norm": reward_norm}
 
 
@@ -457,11 +459,12 @@ def select_seeds(chosen, on_true, on_false):
 
 
 def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: SeedLayout | None = None,
-               attempt: int = 0):
+               attempt: int = 0, source: int | None = None):
     """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
     fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
     :func:`reset_program`; all built for ``layout``). ``attempt`` > 0: the keys of that stall restart
-    (``TrainConfig.restart_every``)."""
+    (``TrainConfig.restart_every``). ``source``: the earlier slot the start begins at (None: the previous;
+    :func:`hnppo_jax.train.restart_source_slot`)."""
     from hnppo_jax import train
 
     slot = train.agent_slot(config, pos)
@@ -469,7 +472,9 @@ def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: 
         k_agent, k_env, k_carry = progs["keys"](seeds_arr, task)
     else:
         k_agent, k_env, k_carry = progs["restart_keys"](seeds_arr, task, attempt)
-    carry = train.TaskCarry(agent=progs["begin"](agents, slot, k_agent, task), env_state=reset_envs(k_env, task),
+    agent = (progs["begin"](agents, slot, k_agent, task) if source is None
+             else progs["begin_from"](agents, slot, k_agent, task, source))
+    carry = train.TaskCarry(agent=agent, env_state=reset_envs(k_env, task),
                             reward_norm=progs["reward_norm"](seeds_arr), key=k_carry,
                             noise=place(train.noise_init(config, len(seeds_arr)), layout))
     return carry, slot
@@ -639,8 +644,9 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 stalled = np.asarray([curve["train_success"][s][-1] < config.restart_below for s in range(n_seeds)])
                 if stalled.any():
                     attempt = (c + 1) // config.restart_every
+                    source = train.restart_source_slot(config, pos, attempt)
                     again, _ = begin_task(restart_config, restart_progs, reset_envs, seeds_arr, agents, pos, task,
-                                          attempt=attempt)
+                                          attempt=attempt, source=source)
                     chosen = place(jnp.asarray(stalled), layout)
                     carry = select_seeds(chosen, again, carry)
                     good = select_seeds(chosen, (again.agent, again.reward_norm), good)
@@ -648,7 +654,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                         restarts[s].append(c + 1)
                     log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} in "
                         f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
-                        f"(stall restart {attempt})")
+                        f"(stall restart {attempt}"
+                        + (")" if source is None else f", from task {tasks[source]}'s network)"))
         agents = carry.agent
         if fresh:
             actors[pos] = progs["actor"](agents, slot)

@@ -51,7 +51,9 @@ FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
 
 
 # TrainConfig fields that only schedule chunks on the host (which task, when to restart or end it).
-SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_start", "end_task_at", "carry_budget")
+RESTART_SOURCES = ("previous", "earlier")
+SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_start", "restart_source", "end_task_at",
+                   "carry_budget")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +92,14 @@ class TrainConfig:
     while the output-layer reset does the opposite (3 of 9 on the first lever-pull door, none by chunk 3;
     the push doors in most seeds). Beginning with one and restarting a stalled attempt with the other needs
     no knowledge of which way the door opens.
+    ``restart_source`` (HN methods, with a restart start other than ``drawn``): the network a restarted
+    attempt starts from. ``previous`` (the default): the previous task's, as the first attempt.
+    ``earlier``: restart K of the task at position p starts from the task at position
+    ``(p - 1 - K) mod p``, so the restarts go back through every earlier task's network in turn. Why: the
+    start network, not the rollout noise, decides a lever-pull door: from one seed's task-1 network four
+    key draws all missed the first lever-pull door (the other two seeds found it in all four), and from
+    the same seed's task-0 network it was found in chunks 4-6 in both draws measured
+    (docs/runs/probe-attempts).
 
     ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
     extension. A task ends after the first chunk in which every seed's training success is at least
@@ -121,6 +131,7 @@ class TrainConfig:
     restart_every: int = 0
     restart_below: float = 0.01
     restart_start: str | None = None
+    restart_source: str = "previous"
     end_task_at: float | None = None
     carry_budget: bool = False
 
@@ -175,6 +186,16 @@ class TrainConfig:
             if not self.restart_every:
                 raise ValueError("restart_start is the start of a stall restart: set restart_every too")
             dataclasses.replace(self.hnppo, task_start=self.restart_start)  # HNPPOConfig's own checks of the pair
+        if self.restart_source not in RESTART_SOURCES:
+            raise ValueError(f"restart_source must be one of {RESTART_SOURCES}, got {self.restart_source!r}")
+        if self.restart_source != "previous":
+            if not self.is_hn or self.method == "hnppo-fresh":
+                raise ValueError(f"restart_source picks an earlier task's network; {self.method} starts from none")
+            if not self.restart_every:
+                raise ValueError("restart_source is where a stall restart starts: set restart_every too")
+            if (self.restart_start or self.hnppo.task_start) == "drawn":
+                raise ValueError("restart_source needs a restart start that begins at an earlier network "
+                                 "(previous, previous-output-reset, ...), not 'drawn'")
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
@@ -257,16 +278,18 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
         def init(key):
             return hnppo_init(key, hc)
 
-        def begin(state, slot, key, task_id):
+        def begin(state, slot, key, task_id, source=None):
+            # source (None: slot - 1): the earlier slot whose network the start begins at (restart_source).
             k_init, k_start = jax.random.split(key)
             if method == "hnppo-fresh":
                 return start_task(hnppo_init(k_init, hc), 0, k_start, hc)
             if gated:
-                # The network the previous slot generates is the one the kept start would train from.
-                previous_actor, _ = task_params(state, jnp.maximum(slot - 1, 0), hc)
+                # The network the source slot generates is the one the kept start would train from.
+                from_slot = jnp.maximum(slot - 1, 0) if source is None else source
+                previous_actor, _ = task_params(state, from_slot, hc)
                 transfer = transfer_success()(previous_actor, task_id, jax.random.fold_in(k_init, 7))
-                return start_task(state, slot, k_start, hc, transfer=transfer)
-            return start_task(state, slot, k_start, hc)
+                return start_task(state, slot, k_start, hc, transfer=transfer, source=source)
+            return start_task(state, slot, k_start, hc, source=source)
 
         def params(state, slot):
             return task_params(state, slot, hc)
@@ -281,7 +304,7 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
     def init(key):
         return ppo_agent_init(key, pc)
 
-    def begin(state, slot, key, task_id):
+    def begin(state, slot, key, task_id, source=None):  # source: HN-PPO's only (TrainConfig refuses it here)
         if method == "ppo":
             return ppo_agent_init(key, pc)
         return ppo_agent_reset_optimizer(state, pc)  # ppo-finetune: keep the networks, restart Adam
@@ -290,6 +313,14 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
         return state.actor, state.critic
 
     return Agent(init, begin, params, make_ppo_update_step(pc))
+
+
+def restart_source_slot(config: TrainConfig, position: int, attempt: int) -> int | None:
+    """The slot a stall restart ``attempt`` (>= 1) of the task at ``position`` starts from under
+    ``config.restart_source`` (None: the task start's own, the previous slot)."""
+    if config.restart_source == "previous" or position < 1 or attempt < 1:
+        return None
+    return (position - 1 - attempt) % position
 
 
 def agent_slot(config: TrainConfig, position: int) -> int:

@@ -347,6 +347,29 @@ def test_task_start_shrink_perturb_interpolates_the_actor_toward_a_fresh_init(cr
             dataclasses.replace(cfg, start_keep=bad)
 
 
+def test_a_start_from_an_earlier_source_writes_that_tasks_network():
+    """source=0 at task 2 (TrainConfig.restart_source): the new task generates task 0's recorded network,
+    not task 1's; both held. A source that is not an earlier task, or one with the drawn start, is refused."""
+    cfg = _output_config(task_start="previous")
+    step = jax.jit(make_update_step(cfg))
+    spec = cfg.hypernet_spec
+    for source, want in ((None, 1), (0, 0), (1, 1)):
+        start = jax.jit(lambda s, t, k: start_task(s, t, k, cfg, source=source if t == 2 else None),
+                        static_argnums=1)
+        state = _two_tasks_then_the_third(cfg, step, start, batch_seed=70)
+        outs = np.asarray(jax.vmap(lambda e: hypernet_apply(state.theta, e, spec))(state.embeddings))
+        targets = np.asarray(state.targets)
+        np.testing.assert_allclose(outs[2], targets[want], atol=2e-5, err_msg=str(source))
+        np.testing.assert_allclose(outs[:2], targets[:2], atol=2e-5)
+    assert np.max(np.abs(targets[0] - targets[1])) > 1e-3  # the two sources are different networks
+    state = hnppo_init(jax.random.PRNGKey(0), cfg)
+    for bad in (2, -1):
+        with pytest.raises(ValueError, match="source must be an earlier task"):
+            start_task(state, 2, jax.random.PRNGKey(1), cfg, source=bad)
+    with pytest.raises(ValueError, match="'drawn' begins at none"):
+        start_task(state, 2, jax.random.PRNGKey(1), dataclasses.replace(cfg, task_start="drawn"), source=0)
+
+
 # ------------------------------------------------------------ the head session (one rollout's steps)
 
 

@@ -1066,6 +1066,40 @@ def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_sta
     assert got["env_steps_per_task"] == [2 * 64, 4 * 64] and len(got["curves"][1]["env_steps"]) == 4
 
 
+def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, capsys):
+    """--restart-source earlier: restart K of the task at position p starts from position (p - 1 - K) mod p.
+    At position 1 that is the previous task anyway (the same numbers as the plain restart); at position 2 the
+    first restart starts from task 0's network, so that task's restarted chunk differs and nothing before
+    it does. Settings without a restart, or whose restart starts at no earlier network, are refused."""
+    from hnppo_jax import train
+
+    restart = ["--tasks", "0-2", "--restart-every", "1", "--restart-below", "1", "--restart-start", "previous"]
+    plain, earlier = tmp_path / "plain", tmp_path / "earlier"
+    _run(plain, "hnppo", *restart)
+    _run(earlier, "hnppo", *restart, "--restart-source", "earlier")
+    plain, earlier = _load(plain), _load(earlier)
+    assert earlier["config"]["restart_source"] == "earlier" and earlier["restarts"] == plain["restarts"]
+    assert earlier["curves"][:2] == plain["curves"][:2]
+    for s in range(2):
+        assert earlier["curves"][2]["reward"][s][0] == plain["curves"][2]["reward"][s][0]
+    assert any(earlier["curves"][2]["reward"][s][1] != plain["curves"][2]["reward"][s][1] for s in range(2))
+    cfg = _config("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
+                  "--restart-source", "earlier")
+    assert [train.restart_source_slot(cfg, p, k) for p, k in ((0, 1), (1, 1), (2, 1), (2, 2), (4, 1), (4, 4))] == \
+        [None, 0, 0, 1, 2, 3]
+    assert train.restart_source_slot(dataclasses.replace(cfg, restart_source="previous"), 4, 1) is None
+    assert set(train.RESTART_SOURCES) == {"previous", "earlier"}  # run_cl's --restart-source choices
+    for argv, message in ((("--method", "hnppo", "--task-start", "previous", "--restart-source", "earlier"),
+                           "set restart_every too"),
+                          (("--method", "ppo-finetune", "--restart-every", "2", "--restart-source", "earlier"),
+                           "starts from none"),
+                          (("--method", "hnppo", "--restart-every", "2", "--task-start", "drawn",
+                            "--restart-source", "earlier"), "not 'drawn'")):
+        with pytest.raises(SystemExit):
+            _config(*argv)
+        assert message in capsys.readouterr().err, argv
+
+
 def test_early_end_passes_the_unspent_budget_on(runs, monkeypatch, tmp_path):
     """--end-task-at / --carry-budget, with the chunk's training success replaced (a smoke run opens
     nothing): tasks 0 and 1 end after their first chunk when every seed clears the threshold, what they
