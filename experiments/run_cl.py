@@ -110,6 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", help=f"one of {', '.join(PRESETS)} (default cpu)")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
+    p.add_argument("--branch-from", type=Path, default=None,
+                   help="start --out from this study's checkpoint after --branch-after: allowed when the configs "
+                        "differ only in the schedule (restart, early end) and it would have decided the same on "
+                        "those tasks (hnppo_jax.branch); the rest trains under this study's schedule")
+    p.add_argument("--branch-after", type=int, default=None, help="with --branch-from: the task position K")
     g = p.add_argument_group("overrides (default: the preset's / the method's)")
     g.add_argument("--updates-per-task", type=parse_updates, default=None,
                    help="PPO updates per task: one int for every task, or one per task id 0-5 (e.g. "
@@ -346,14 +351,15 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
 
 
 
-def run(config, args, log=print) -> dict:
-    """The study that ``args`` names (its --out, --resume, --stop-after-task, --per-task-eval, --devices)."""
+def run(config, args, log=print, record: dict | None = None) -> dict:
+    """The study that ``args`` names (its --out, --resume, --stop-after-task, --per-task-eval, --devices);
+    ``record``: its record (default :func:`config_record`)."""
     from hnppo_jax.layout import SeedLayout
     from hnppo_jax.study import run_study
 
     return run_study(config, args.tasks, args.seeds, args.out, resume=args.resume,
                      per_task_eval=args.per_task_eval, stop_after_task=args.stop_after_task,
-                     record=config_record(config, args), label=args.method, log=log,
+                     record=record or config_record(config, args), label=args.method, log=log,
                      layout=SeedLayout(args.devices))
 
 
@@ -370,11 +376,27 @@ def main(argv=None) -> dict:
         parser.error(str(exc))
     config = build_config(args, parser)
     record = config_record(config, args)
+    if (args.branch_from is None) != (args.branch_after is None):
+        parser.error("--branch-from and --branch-after go together")
+    if args.branch_from is not None and args.resume:
+        parser.error("--branch-from starts a new study; --resume continues one (a branch resumes with --resume alone)")
     _check_out(args.out, record, args.resume, parser)
+    if args.resume and (args.out / "study.json").is_file():  # a resumed branch keeps where it came from
+        old = json.loads((args.out / "study.json").read_text())
+        if "branched_from" in old:
+            record["branched_from"] = old["branched_from"]
     try:  # the library's own layout check, here so that a bad layout is a usage error
         SeedLayout(args.devices).check(len(args.seeds))
     except ValueError as exc:
         parser.error(str(exc))
+    if args.branch_from is not None:
+        from hnppo_jax.branch import BranchError, branch_study
+
+        try:
+            record = branch_study(args.branch_from, args.branch_after, args.out, config, record)
+        except BranchError as exc:
+            parser.error(str(exc))
+        args.resume = True
     import jax
 
     # The host waits for every chunk anyway: run programs synchronously, one at a time. (The hang once
@@ -388,7 +410,7 @@ def main(argv=None) -> dict:
     from hnppo_jax.study import CheckpointError, StudyWriteError
 
     try:
-        return run(config, args, log)
+        return run(config, args, log, record)
     except CheckpointError as exc:  # nothing was changed in --out: the damaged files are left for a look
         parser.error(f"--resume: {exc}")
     except StudyWriteError as exc:  # a full disk: what finished is on disk, the message says how to go on

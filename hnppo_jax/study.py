@@ -55,6 +55,8 @@ def study_identity(record: dict) -> dict:
     change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
     from hnppo_jax.train import HN_METHODS
 
+    # Where a branch's first tasks came from (hnppo_jax.branch) changes none of its numbers.
+    record = {k: v for k, v in record.items() if k != "branched_from"}
     if not isinstance(record.get("config"), dict):
         return record
     try:

@@ -1100,6 +1100,61 @@ def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, c
         assert message in capsys.readouterr().err, argv
 
 
+def test_a_branch_repeats_its_sources_first_tasks_and_trains_the_rest_on_its_own_schedule(runs, tmp_path, capsys):
+    """--branch-from / --branch-after: a study that differs from a finished one only in the schedule (here
+    task 1's budget) starts from its checkpoint after task 0: task 0's numbers are the source's, task 1 runs
+    its own budget and begins as the source's task 1 did. A schedule that would have decided otherwise on
+    the shared tasks (a restart the source never made), another config, other tasks or a used --out are
+    refused before anything is written."""
+    from hnppo_jax.study import study_identity
+
+    _, outs = runs
+    src = outs["hnppo"]
+    plain = _load(src)
+    branch = tmp_path / "branch"
+    _run(branch, "hnppo", "--branch-from", str(src), "--branch-after", "0", "--updates-per-task", "2,4,2,2,2,2")
+    got = _load(branch)
+    assert got["branched_from"] == {"run": str(src), "after_task": 0}
+    assert json.loads((branch / "study.json").read_text())["branched_from"] == got["branched_from"]
+    assert got["curves"][0] == plain["curves"][0]
+    assert np.asarray(got["accuracy_matrix"])[:, 0].tolist() == np.asarray(plain["accuracy_matrix"])[:, 0].tolist()
+    assert got["curves"][1]["env_steps"] == [64, 128, 192, 256]
+    for s in range(2):
+        assert got["curves"][1]["reward"][s][:2] == plain["curves"][1]["reward"][s]
+    assert got["task_chunks"][1] == {"budget": 4, "run": 4, "ended_early": False}
+    assert study_identity(got) != study_identity(plain)  # another study, with its own record
+    # a resume of the branch keeps where it came from
+    parser = run_cl.build_parser()
+    args = parser.parse_args(["--out", str(branch), "--method", "hnppo", *SMOKE, "--updates-per-task", "2,4,2,2,2,2",
+                              "--resume"])
+    run_cl._check_out(branch, run_cl.config_record(run_cl.build_config(args, parser), args), True, parser)
+    bad = [
+        (["--branch-after", "0", "--restart-every", "1", "--restart-below", "1"], "the source restarted after chunks"),
+        (["--branch-after", "0", "--eval-worlds", "3"], "differ in eval_worlds"),
+        (["--branch-after", "0", "--updates-per-task", "1,2,2,2,2,2"], "would run 1"),
+        (["--branch-after", "0", "--clip", "0.1"], "differ in hnppo"),
+        (["--branch-after", "0", "--updates-per-task", "4,2,2,2,2,2"], "would run more"),
+        (["--branch-after", "1"], "no task after position 1"),
+        (["--branch-after", "0", "--tasks", "1,0"], "its tasks through position 0"),
+        (["--branch-after", "0", "--seeds", "1,3"], "its seeds"),
+    ]
+    for extra, message in bad:
+        out = tmp_path / "refused"
+        with pytest.raises(SystemExit):
+            _run(out, "hnppo", "--branch-from", str(src), *extra)
+        assert message in capsys.readouterr().err, extra
+        assert not out.exists(), extra
+    with pytest.raises(SystemExit):
+        _run(tmp_path / "r", "hnppo", "--branch-from", str(src))
+    assert "--branch-from and --branch-after go together" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _run(tmp_path / "r", "hnppo", "--branch-from", str(tmp_path / "none"), "--branch-after", "0")
+    assert "study.json not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _run(branch, "hnppo", "--branch-from", str(src), "--branch-after", "0", "--updates-per-task", "2,4,2,2,2,2")
+    assert "already holds this study" in capsys.readouterr().err
+
+
 def test_early_end_passes_the_unspent_budget_on(runs, monkeypatch, tmp_path):
     """--end-task-at / --carry-budget, with the chunk's training success replaced (a smoke run opens
     nothing): tasks 0 and 1 end after their first chunk when every seed clears the threshold, what they

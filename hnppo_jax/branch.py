@@ -1,0 +1,127 @@
+"""Branch a study from another study's checkpoint: the same first tasks, another schedule for the rest.
+
+A study's tasks up to position K are a pure function of its config, its keys and the host-side schedule
+decisions (the stall restarts and early ends of ``TrainConfig``'s ``SCHEDULE_FIELDS``) made on the way. A
+new study whose config differs from a finished one only in those fields (and the per-task budgets)
+therefore reproduces the finished
+one's first K + 1 tasks number for number, *if* its schedule makes the same decisions on them. This module
+checks that on the recorded training curves (:func:`replay_schedule`) and, when it holds, seeds the new
+study's folder with the old one's checkpoints up to K (:func:`branch_study`), so ``run_study(resume=True)``
+goes on from task K + 1. Why: the six-task studies spend 12-70 minutes on tasks whose numbers an earlier
+study already holds (docs/runs: tasks 0-1 are the same in every study with the same HN-PPO config), and the
+open questions are about the later tasks' schedule.
+
+Host-only (json, shutil): nothing here imports jax.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+
+class BranchError(ValueError):
+    """The new study cannot reproduce the source's first tasks; the message says where they part."""
+
+
+def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict], list[list[list[int]]]]:
+    """``(task_chunks, restarts)`` that ``config``'s schedule gives positions ``0..upto`` of a study whose
+    recorded progress is ``progress``, replayed on its per-chunk training success; :class:`BranchError` at
+    the first decision (an early end, a restart, the budget) that differs from the recorded one."""
+    out_chunks, out_restarts = [], []
+    carried = 0
+    for pos in range(upto + 1):
+        curve, recorded = progress["curves"][pos], progress["task_chunks"][pos]
+        success = curve["train_success"]
+        ran = recorded["run"]
+        budget = config.chunks(tasks[pos]) + (carried if config.carry_budget else 0)
+        restarts = [[] for _ in success]
+        run = None  # the chunks this schedule runs; None: more than the source ran
+        for c in range(budget):
+            if c >= ran:
+                break
+            more = c + 1 < budget
+            if config.end_task_at is not None and more and all(s[c] >= config.end_task_at for s in success):
+                run = c + 1
+                break
+            if config.restart_every and (c + 1) % config.restart_every == 0 and more:
+                for i, s in enumerate(success):
+                    if s[c] < config.restart_below:
+                        restarts[i].append(c + 1)
+        else:
+            run = budget
+        if run != ran:
+            raise BranchError(f"task position {pos} (task {tasks[pos]}): the source ran {ran} chunks (budget "
+                              f"{recorded['budget']}); this schedule (budget {budget}) would run "
+                              f"{'more' if run is None else run}")
+        if restarts != progress["restarts"][pos]:
+            raise BranchError(f"task position {pos} (task {tasks[pos]}): the source restarted after chunks "
+                              f"{progress['restarts'][pos]} per seed; this schedule would after {restarts}")
+        out_chunks.append({"budget": budget, "run": run, "ended_early": run < budget})
+        out_restarts.append(restarts)
+        carried += config.chunks(tasks[pos]) - run
+    return out_chunks, out_restarts
+
+
+def _restart_setting(config):
+    """What a restarted attempt starts from: the only schedule fields a fired restart's numbers read."""
+    return (config.restart_start or config.hnppo.task_start, config.restart_source)
+
+
+def branch_study(source: Path, after: int, out: Path, config, record: dict) -> dict:
+    """Seed ``out`` (empty or absent) with ``source``'s checkpoints through task position ``after``, made
+    the checkpoints of the study ``record`` / ``config``; returns the record with ``branched_from`` added
+    (write it as the new study's record). :class:`BranchError` (nothing written) when ``config`` differs
+    from the source's in more than the schedule, the tasks up to ``after`` or the seeds differ, or the
+    schedule would have decided otherwise on them."""
+    from hnppo_jax.study import config_from_study, finished_checkpoints, progress_path, study_identity
+
+    source, out = Path(source), Path(out)
+    study_path = source / "study.json"
+    if not study_path.is_file():
+        raise BranchError(f"--branch-from {source}: study.json not found")
+    src = json.loads(study_path.read_text())
+    if isinstance(after, bool) or not isinstance(after, int) or after < 0:
+        raise BranchError(f"--branch-after must be a task position >= 0, got {after!r}")
+    if after + 1 >= len(record["tasks"]):
+        raise BranchError(f"--branch-after {after}: the new study has no task after position {after}")
+    for key in ("method", "seeds", "per_task_eval"):
+        if src.get(key) != record.get(key):
+            raise BranchError(f"--branch-from {source}: its {key} is {src.get(key)!r}, this study's {record.get(key)!r}")
+    if src["tasks"][:after + 1] != record["tasks"][:after + 1]:
+        raise BranchError(f"--branch-from {source}: its tasks through position {after} are {src['tasks'][:after + 1]}, "
+                          f"this study's {record['tasks'][:after + 1]}")
+    old = config_from_study(src)
+    # The budgets are schedule too: the replay checks those of the shared tasks, the rest are the branch's.
+    a, b = ({k: v for k, v in json.loads(json.dumps(dataclasses.asdict(c.without_schedule()))).items()
+             if k != "updates_per_task"} for c in (old, config))
+    if a != b:
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise BranchError(f"--branch-from {source}: the configs differ in {', '.join(diff)}, not only in the "
+                          "schedule (a branch shares every number of its first tasks with its source)")
+    ck = source / "checkpoints" / f"after_task_{after}"
+    if ck not in finished_checkpoints(source):
+        raise BranchError(f"--branch-from {source}: {ck} is not a finished checkpoint")
+    progress = json.loads(progress_path(ck).read_text())
+    if "study" in progress and study_identity(progress["study"]) != study_identity(src):
+        raise BranchError(f"--branch-from {source}: {ck} was written by another study")
+    if any(map(any, progress.get("restarts", [])[:after + 1])) and _restart_setting(old) != _restart_setting(config):
+        raise BranchError(f"--branch-from {source}: a stall restart fired by position {after}, and this study "
+                          f"restarts from {_restart_setting(config)}, the source from {_restart_setting(old)}")
+    task_chunks, restarts = replay_schedule(config, record["tasks"], progress, after)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise BranchError(f"--out {out} is not an empty folder; a branch starts a new study")
+    branched = {**record, "branched_from": {"run": str(source), "after_task": after}}
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    for q in range(after + 1):
+        src_ck = source / "checkpoints" / f"after_task_{q}"
+        if src_ck not in finished_checkpoints(source):
+            continue  # the resume needs only the last; earlier ones are its fallback when present
+        shutil.copytree(src_ck, out / "checkpoints" / src_ck.name)
+        p = json.loads(progress_path(src_ck).read_text())
+        p["study"] = branched
+        p["task_chunks"], p["restarts"] = task_chunks[:q + 1], restarts[:q + 1]
+        progress_path(out / "checkpoints" / src_ck.name).write_text(json.dumps(p))
+    return branched
