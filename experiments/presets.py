@@ -69,8 +69,10 @@ PAPER = Preset(
 # attempts (A 0.665 against 0.695 without it; docs/runs/hnppo-restart-0-5-3s, README "When the lever doors
 # are found"). The early end of a solved task (TrainConfig.end_task_at / carry_budget) stays off until its
 # study is in: it only moves budget between tasks. The critic reset (HNPPOConfig.critic_start) with it gave
-# A 0.826 in one 3-seed study (docs/runs/hnppo-critic-0-5-3s); the preset waits for the study that adds the
-# restart into the output reset (TrainConfig.restart_start) to it. `--update-rule paper` restores the paper's step; on this preset pass
+# A 0.826 in one 3-seed study (docs/runs/hnppo-critic-0-5-3s), and with a restart into the output reset
+# (TrainConfig.restart_start) A 0.870, every push door in 3/3 seeds (docs/runs/hnppo-combined-0-5-3s). The
+# preset waits for the restart from the earlier networks (TrainConfig.restart_source), which targets the one
+# seed in three that misses the lever-pull pair in every study: the next six-task study adds it. `--update-rule paper` restores the paper's step; on this preset pass
 # `--lr 2e-6 --adam-flavor optax --hnet-init torch` with it for the previous cpu settings.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6,
              epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
