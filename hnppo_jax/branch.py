@@ -35,6 +35,7 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
     for pos in range(upto + 1):
         curve, recorded = progress["curves"][pos], progress["task_chunks"][pos]
         success = curve["train_success"]
+        recorded_restarts = progress["restarts"][pos]
         ran = recorded["run"]
         budget = config.chunks(tasks[pos]) + (carried if config.carry_budget else 0)
         restarts = [[] for _ in success]
@@ -56,18 +57,30 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
             raise BranchError(f"task position {pos} (task {tasks[pos]}): the source ran {ran} chunks (budget "
                               f"{recorded['budget']}); this schedule (budget {budget}) would run "
                               f"{'more' if run is None else run}")
-        if restarts != progress["restarts"][pos]:
+        if restarts != recorded_restarts:
             raise BranchError(f"task position {pos} (task {tasks[pos]}): the source restarted after chunks "
-                              f"{progress['restarts'][pos]} per seed; this schedule would after {restarts}")
+                              f"{recorded_restarts} per seed; this schedule would after {restarts}")
         out_chunks.append({"budget": budget, "run": run, "ended_early": run < budget})
         out_restarts.append(restarts)
         carried += config.chunks(tasks[pos]) - run
     return out_chunks, out_restarts
 
 
-def _restart_setting(config):
-    """What a restarted attempt starts from: the only schedule fields a fired restart's numbers read."""
-    return (config.restart_start or config.hnppo.task_start, config.restart_source)
+def _fired_restarts_start(config, progress: dict, upto: int) -> list:
+    """For every restart recorded through position ``upto``: what ``config`` would begin it with (the
+    attempt's number, which picks its keys, the start and the source slot). Two configs that agree on this
+    list make the same restarted attempts."""
+    from hnppo_jax.train import restart_source_slot
+
+    start = config.restart_start or config.hnppo.task_start
+    out = []
+    for pos in range(upto + 1):
+        for chunks in progress["restarts"][pos]:
+            for c in chunks:
+                attempt = c // config.restart_every if config.restart_every else None
+                slot = None if attempt is None else restart_source_slot(config, pos, attempt)
+                out.append((pos, c, attempt, start, max(pos - 1, 0) if slot is None else slot))
+    return out
 
 
 def branch_study(source: Path, after: int, out: Path, config, record: dict) -> dict:
@@ -90,13 +103,18 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
     for key in ("method", "seeds", "per_task_eval"):
         if src.get(key) != record.get(key):
             raise BranchError(f"--branch-from {source}: its {key} is {src.get(key)!r}, this study's {record.get(key)!r}")
-    if src["tasks"][:after + 1] != record["tasks"][:after + 1]:
-        raise BranchError(f"--branch-from {source}: its tasks through position {after} are {src['tasks'][:after + 1]}, "
-                          f"this study's {record['tasks'][:after + 1]}")
+    # The rows of R for the shared tasks score every task of the sequence: the branch's must be the source's
+    # (or the first of them).
+    if src["tasks"][:len(record["tasks"])] != record["tasks"]:
+        raise BranchError(f"--branch-from {source}: its tasks are {src['tasks']}; a branch's must be the same "
+                          f"or their first ones, not {record['tasks']}")
     old = config_from_study(src)
     # The budgets are schedule too: the replay checks those of the shared tasks, the rest are the branch's.
+    from hnppo_jax.train import HN_METHODS
+
+    skip = {"updates_per_task"} | (set() if config.method in HN_METHODS else {"hnppo"})  # as study_identity
     a, b = ({k: v for k, v in json.loads(json.dumps(dataclasses.asdict(c.without_schedule()))).items()
-             if k != "updates_per_task"} for c in (old, config))
+             if k not in skip} for c in (old, config))
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise BranchError(f"--branch-from {source}: the configs differ in {', '.join(diff)}, not only in the "
@@ -107,14 +125,24 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
     progress = json.loads(progress_path(ck).read_text())
     if "study" in progress and study_identity(progress["study"]) != study_identity(src):
         raise BranchError(f"--branch-from {source}: {ck} was written by another study")
-    if any(map(any, progress.get("restarts", [])[:after + 1])) and _restart_setting(old) != _restart_setting(config):
-        raise BranchError(f"--branch-from {source}: a stall restart fired by position {after}, and this study "
-                          f"restarts from {_restart_setting(config)}, the source from {_restart_setting(old)}")
+    # Records from before the early end and the restart were recorded: what run_study's resume assumes.
+    from hnppo_jax.study import _task_chunks
+
+    n_seeds = len(src["seeds"])
+    progress.setdefault("restarts", [[[] for _ in range(n_seeds)] for _ in range(progress["done_tasks"])])
+    progress.setdefault("task_chunks", [_task_chunks(old, src["tasks"][q], progress["curves"][q])
+                                        for q in range(progress["done_tasks"])])
+    if _fired_restarts_start(old, progress, after) != _fired_restarts_start(config, progress, after):
+        raise BranchError(f"--branch-from {source}: a stall restart fired by position {after} that this study "
+                          "would begin otherwise (another attempt number, start or source network)")
     task_chunks, restarts = replay_schedule(config, record["tasks"], progress, after)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise BranchError(f"--out {out} is not an empty folder; a branch starts a new study")
+    from hnppo_jax.study import _atomic_text
+
     branched = {**record, "branched_from": {"run": str(source), "after_task": after}}
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    _atomic_text(out / "study.json", json.dumps(branched, indent=1))  # an interrupted branch still says so
     for q in range(after + 1):
         src_ck = source / "checkpoints" / f"after_task_{q}"
         if src_ck not in finished_checkpoints(source):
@@ -122,6 +150,10 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
         shutil.copytree(src_ck, out / "checkpoints" / src_ck.name)
         p = json.loads(progress_path(src_ck).read_text())
         p["study"] = branched
+        n = len(record["tasks"])
+        for key in ("rows", "door_rows", "dist_rows"):
+            if key in p:
+                p[key] = [[cells[:n] for cells in row] for row in p[key]]  # [position][seed][task]
         p["task_chunks"], p["restarts"] = task_chunks[:q + 1], restarts[:q + 1]
         progress_path(out / "checkpoints" / src_ck.name).write_text(json.dumps(p))
     return branched

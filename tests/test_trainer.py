@@ -1123,6 +1123,13 @@ def test_a_branch_repeats_its_sources_first_tasks_and_trains_the_rest_on_its_own
         assert got["curves"][1]["reward"][s][:2] == plain["curves"][1]["reward"][s]
     assert got["task_chunks"][1] == {"budget": 4, "run": 4, "ended_early": False}
     assert study_identity(got) != study_identity(plain)  # another study, with its own record
+    # A branch of a three-task study with its first two tasks is the two-task study, R's rows cut to them.
+    three, cut = tmp_path / "three", tmp_path / "cut"
+    _run(three, "hnppo", "--tasks", "0-2")
+    _run(cut, "hnppo", "--branch-from", str(three), "--branch-after", "0")
+    cut = _load(cut)
+    assert cut.pop("branched_from") == {"run": str(three), "after_task": 0}
+    assert _numbers(cut) == _numbers(plain)
     # a resume of the branch keeps where it came from
     parser = run_cl.build_parser()
     args = parser.parse_args(["--out", str(branch), "--method", "hnppo", *SMOKE, "--updates-per-task", "2,4,2,2,2,2",
@@ -1135,7 +1142,8 @@ def test_a_branch_repeats_its_sources_first_tasks_and_trains_the_rest_on_its_own
         (["--branch-after", "0", "--clip", "0.1"], "differ in hnppo"),
         (["--branch-after", "0", "--updates-per-task", "4,2,2,2,2,2"], "would run more"),
         (["--branch-after", "1"], "no task after position 1"),
-        (["--branch-after", "0", "--tasks", "1,0"], "its tasks through position 0"),
+        (["--branch-after", "0", "--tasks", "1,0"], "a branch's must be the same or their first ones"),
+        (["--branch-after", "0", "--tasks", "0-2"], "a branch's must be the same or their first ones"),
         (["--branch-after", "0", "--seeds", "1,3"], "its seeds"),
     ]
     for extra, message in bad:
@@ -1209,3 +1217,19 @@ def test_select_seeds_takes_each_seeds_slice_from_the_chosen_tree():
     np.testing.assert_array_equal(got["w"], [[0, 1], [-2, -3], [4, 5]])
     np.testing.assert_array_equal(got["k"], [1, 8, 3])
     assert got["n"] is None
+
+
+def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
+    """A restart after chunk 6 is attempt 2 at restart_every 3 and attempt 1 at 6 (other keys): a branch
+    across that is refused; across an earlier/previous source that picks the same network it is not."""
+    from hnppo_jax import branch
+    from hnppo_jax.train import TrainConfig
+
+    progress = {"restarts": [[[6], []], [[], []], [[6], []]]}
+    every3, every6 = (TrainConfig(method="hnppo", restart_every=k) for k in (3, 6))
+    assert branch._fired_restarts_start(every3, progress, 0) != branch._fired_restarts_start(every6, progress, 0)
+    hn = dataclasses.replace(every6.hnppo, task_start="previous")
+    previous, earlier = (dataclasses.replace(every6, hnppo=hn, restart_source=s) for s in ("previous", "earlier"))
+    # position 0 has no earlier network: the same either way; position 2, attempt 1: task 1's vs task 0's
+    assert branch._fired_restarts_start(previous, progress, 1) == branch._fired_restarts_start(earlier, progress, 1)
+    assert branch._fired_restarts_start(previous, progress, 2) != branch._fired_restarts_start(earlier, progress, 2)
