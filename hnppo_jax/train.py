@@ -98,8 +98,10 @@ class TrainConfig:
     ``(p - 1 - K) mod p``, so the restarts go back through every earlier task's network in turn. Why: the
     start network, not the rollout noise, decides a lever-pull door: from one seed's task-1 network four
     key draws all missed the first lever-pull door (the other two seeds found it in all four), and from
-    the same seed's task-0 network it was found in chunks 4-6 in both draws measured
-    (docs/runs/probe-attempts).
+    the same seed's task-0 network it was found in chunks 4-6 in all three draws measured
+    (docs/runs/probe-attempts). In the tasks 0-3 study with it (docs/runs/hnppo-earlier-0-3-3s) that seed
+    opened the lever-pull pair on its third restart, the second from task 0, and every task reached 0.9 in
+    every seed (A 0.981); a window of 6 chunks is at the edge of the 4-6 such a restart needs.
 
     ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
     extension. A task ends after the first chunk in which every seed's training success is at least
