@@ -103,6 +103,8 @@ def parse_updates(text: str) -> tuple[int, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hnppo_jax.train import RESTART_SOURCES  # build_config imports hnppo_jax.train anyway
+
     p = argparse.ArgumentParser(prog="python -m experiments.run_cl", description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHOD_CHOICES)}")
     p.add_argument("--tasks", type=parse_tasks, default=parse_tasks("0-5"), help="'0-5' or '0,2,3'")
@@ -128,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--restart-start", choices=TASK_STARTS,
                    default=None, help="HN-PPO: the task start a stall restart begins with (default: --task-start's; "
                                       "TrainConfig.restart_start)")
-    g.add_argument("--restart-source", choices=("previous", "earlier"), default=None,
+    g.add_argument("--restart-source", choices=RESTART_SOURCES, default=None,
                    help="HN-PPO: the network a stall restart starts from: the previous task's (previous, the "
                         "default) or, restart K at task position p, position (p - 1 - K) mod p's, every earlier "
                         "task's in turn (earlier; TrainConfig.restart_source)")

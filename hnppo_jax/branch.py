@@ -30,27 +30,27 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
     """``(task_chunks, restarts)`` that ``config``'s schedule gives positions ``0..upto`` of a study whose
     recorded progress is ``progress``, replayed on its per-chunk training success; :class:`BranchError` at
     the first decision (an early end, a restart, the budget) that differs from the recorded one."""
+    from hnppo_jax.train import carried_chunks, ends_task, stalled_seeds
+
     out_chunks, out_restarts = [], []
-    carried = 0
     for pos in range(upto + 1):
         curve, recorded = progress["curves"][pos], progress["task_chunks"][pos]
         success = curve["train_success"]
         recorded_restarts = progress["restarts"][pos]
         ran = recorded["run"]
-        budget = config.chunks(tasks[pos]) + (carried if config.carry_budget else 0)
+        budget = config.chunks(tasks[pos]) + carried_chunks(config, tasks, out_chunks)
         restarts = [[] for _ in success]
         run = None  # the chunks this schedule runs; None: more than the source ran
         for c in range(budget):
             if c >= ran:
                 break
-            more = c + 1 < budget
-            if config.end_task_at is not None and more and all(s[c] >= config.end_task_at for s in success):
+            last = [s[c] for s in success]
+            if ends_task(config, c + 1, budget, last):
                 run = c + 1
                 break
-            if config.restart_every and (c + 1) % config.restart_every == 0 and more:
-                for i, s in enumerate(success):
-                    if s[c] < config.restart_below:
-                        restarts[i].append(c + 1)
+            for i, stalled in enumerate(stalled_seeds(config, c + 1, budget, last)):
+                if stalled:
+                    restarts[i].append(c + 1)
         else:
             run = budget
         if run != ran:
@@ -62,7 +62,6 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
                               f"{recorded_restarts} per seed; this schedule would after {restarts}")
         out_chunks.append({"budget": budget, "run": run, "ended_early": run < budget})
         out_restarts.append(restarts)
-        carried += config.chunks(tasks[pos]) - run
     return out_chunks, out_restarts
 
 
@@ -70,14 +69,14 @@ def _fired_restarts_start(config, progress: dict, upto: int) -> list:
     """For every restart recorded through position ``upto``: what ``config`` would begin it with (the
     attempt's number, which picks its keys, the start and the source slot). Two configs that agree on this
     list make the same restarted attempts."""
-    from hnppo_jax.train import restart_source_slot
+    from hnppo_jax.train import restart_attempt, restart_source_slot
 
-    start = config.restart_start or config.hnppo.task_start
+    start = config.restart_task_start
     out = []
     for pos in range(upto + 1):
         for chunks in progress["restarts"][pos]:
             for c in chunks:
-                attempt = c // config.restart_every if config.restart_every else None
+                attempt = restart_attempt(config, c) if config.restart_every else None
                 slot = None if attempt is None else restart_source_slot(config, pos, attempt)
                 out.append((pos, c, attempt, start, max(pos - 1, 0) if slot is None else slot))
     return out

@@ -532,7 +532,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     progs = agent_programs(config.without_schedule(), **on)
     # A stall restart begins with its own task start (TrainConfig.restart_start), or the study's.
     restart_config = config if config.restart_start is None else dataclasses.replace(
-        config, hnppo=dataclasses.replace(config.hnppo, task_start=config.restart_start))
+        config, hnppo=dataclasses.replace(config.hnppo, task_start=config.restart_task_start))
     restart_progs = progs if restart_config is config else agent_programs(restart_config.without_schedule(), **on)
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
@@ -588,12 +588,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         rollbacks = np.zeros(n_seeds, np.int64)
         good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
         steps_task = 0
-        # What the earlier tasks left unspent (TrainConfig.carry_budget): their own budgets less the chunks they
-        # ran (a task's recorded budget already holds what it was passed, so it is not the base). From the
-        # record, so a resumed study gives each task the budget the uninterrupted one would.
-        carried = (sum(config.chunks(tasks[q]) - tc["run"] for q, tc in enumerate(progress["task_chunks"]))
-                   if config.carry_budget else 0)
-        n_chunks = config.chunks(task) + carried
+        # From the record, so a resumed study gives each task the budget the uninterrupted one would.
+        n_chunks = config.chunks(task) + train.carried_chunks(config, tasks, progress["task_chunks"])
         ended_early = False
         restarts: list[list[int]] = [[] for _ in seeds]  # per seed, the chunks after which it restarted
         for c in range(n_chunks):
@@ -635,29 +631,28 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
                 f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - t_start)} eta {eta}")
             # Before the restart: a task that ends restarts no seed.
-            if config.end_task_at is not None and c + 1 < n_chunks and all(
-                    curve["train_success"][s][-1] >= config.end_task_at for s in range(n_seeds)):
+            last = [curve["train_success"][s][-1] for s in range(n_seeds)]
+            if train.ends_task(config, c + 1, n_chunks, last):
                 ended_early = True
                 log(f"[{label}] task {task} chunk {c + 1}: training success >= {config.end_task_at} in every seed; "
                     f"the task ends, {n_chunks - c - 1} chunks unspent"
                     + (" (passed to the next task)" if config.carry_budget and pos + 1 < len(tasks) else ""))
                 break
-            if config.restart_every and (c + 1) % config.restart_every == 0 and c + 1 < n_chunks:
-                stalled = np.asarray([curve["train_success"][s][-1] < config.restart_below for s in range(n_seeds)])
-                if stalled.any():
-                    attempt = (c + 1) // config.restart_every
-                    source = train.restart_source_slot(config, pos, attempt)
-                    again, _ = begin_task(restart_config, restart_progs, reset_envs, seeds_arr, agents, pos, task,
-                                          attempt=attempt, source=source)
-                    chosen = place(jnp.asarray(stalled), layout)
-                    carry = select_seeds(chosen, again, carry)
-                    good = select_seeds(chosen, (again.agent, again.reward_norm), good)
-                    for s in np.flatnonzero(stalled):
-                        restarts[s].append(c + 1)
-                    log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} in "
-                        f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
-                        f"(stall restart {attempt}"
-                        + (")" if source is None else f", from task {tasks[source]}'s network)"))
+            stalled = np.asarray(train.stalled_seeds(config, c + 1, n_chunks, last))
+            if stalled.any():
+                attempt = train.restart_attempt(config, c + 1)
+                source = train.restart_source_slot(config, pos, attempt)
+                again, _ = begin_task(restart_config, restart_progs, reset_envs, seeds_arr, agents, pos, task,
+                                      attempt=attempt, source=source)
+                chosen = place(jnp.asarray(stalled), layout)
+                carry = select_seeds(chosen, again, carry)
+                good = select_seeds(chosen, (again.agent, again.reward_norm), good)
+                for s in np.flatnonzero(stalled):
+                    restarts[s].append(c + 1)
+                log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} in "
+                    f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
+                    f"(stall restart {attempt}"
+                    + (")" if source is None else f", from task {tasks[source]}'s network)"))
         agents = carry.agent
         if fresh:
             actors[pos] = progs["actor"](agents, slot)

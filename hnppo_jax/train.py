@@ -195,7 +195,7 @@ class TrainConfig:
                 raise ValueError(f"restart_source picks an earlier task's network; {self.method} starts from none")
             if not self.restart_every:
                 raise ValueError("restart_source is where a stall restart starts: set restart_every too")
-            if (self.restart_start or self.hnppo.task_start) == "drawn":
+            if self.restart_task_start == "drawn":
                 raise ValueError("restart_source needs a restart start that begins at an earlier network "
                                  "(previous, previous-output-reset, ...), not 'drawn'")
         if not self.reward_clip > 0:
@@ -211,6 +211,11 @@ class TrainConfig:
         want_generated = self.method != "hnppo-fc"
         if self.is_hn and self.hnppo.generated_critic != want_generated:
             object.__setattr__(self, "hnppo", dataclasses.replace(self.hnppo, generated_critic=want_generated))
+
+    @property
+    def restart_task_start(self) -> str:
+        """The HN-PPO task start a stall restart begins with (``restart_start``, else the study's own)."""
+        return self.restart_start or self.hnppo.task_start
 
     @property
     def is_hn(self) -> bool:
@@ -315,6 +320,36 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
         return state.actor, state.critic
 
     return Agent(init, begin, params, make_ppo_update_step(pc))
+
+
+# The host-side schedule's decisions after 1-based ``chunk`` of a task's ``n_chunks`` (none after its last),
+# from each seed's training success over that chunk: shared by the study loop and the branch's replay of it.
+
+
+def ends_task(config: TrainConfig, chunk: int, n_chunks: int, train_success) -> bool:
+    """``TrainConfig.end_task_at``: every seed at least the threshold ends the task after this chunk."""
+    return (config.end_task_at is not None and chunk < n_chunks
+            and all(s >= config.end_task_at for s in train_success))
+
+
+def stalled_seeds(config: TrainConfig, chunk: int, n_chunks: int, train_success) -> list[bool]:
+    """Per seed, whether a stall restart (``TrainConfig.restart_every``) begins it again after this chunk."""
+    due = bool(config.restart_every) and chunk % config.restart_every == 0 and chunk < n_chunks
+    return [due and s < config.restart_below for s in train_success]
+
+
+def restart_attempt(config: TrainConfig, chunk: int) -> int:
+    """The number of the stall restart after this chunk (it picks the restart's keys and source)."""
+    return chunk // config.restart_every
+
+
+def carried_chunks(config: TrainConfig, tasks, task_chunks: list[dict]) -> int:
+    """What the tasks recorded in ``task_chunks`` left unspent for the next (``TrainConfig.carry_budget``):
+    their own budgets less the chunks they ran (a recorded budget already holds what it was passed, so it
+    is not the base)."""
+    if not config.carry_budget:
+        return 0
+    return sum(config.chunks(tasks[q]) - tc["run"] for q, tc in enumerate(task_chunks))
 
 
 def restart_source_slot(config: TrainConfig, position: int, attempt: int) -> int | None:

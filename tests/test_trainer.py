@@ -1088,7 +1088,7 @@ def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, c
     assert [train.restart_source_slot(cfg, p, k) for p, k in ((0, 1), (1, 1), (2, 1), (2, 2), (4, 1), (4, 4))] == \
         [None, 0, 0, 1, 2, 3]
     assert train.restart_source_slot(dataclasses.replace(cfg, restart_source="previous"), 4, 1) is None
-    assert set(train.RESTART_SOURCES) == {"previous", "earlier"}  # run_cl's --restart-source choices
+    assert set(train.RESTART_SOURCES) == {"previous", "earlier"}
     for argv, message in ((("--method", "hnppo", "--task-start", "previous", "--restart-source", "earlier"),
                            "set restart_every too"),
                           (("--method", "ppo-finetune", "--restart-every", "2", "--restart-source", "earlier"),
