@@ -133,7 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--restart-source", choices=RESTART_SOURCES, default=None,
                    help="HN-PPO: the network a stall restart starts from: the previous task's (previous, the "
                         "default) or, restart K at task position p, position (p - 1 - K) mod p's, every earlier "
-                        "task's in turn (earlier; TrainConfig.restart_source)")
+                        "task's in turn (earlier), or restart 1 with --restart-start at the previous network and "
+                        "restart K >= 2 with --task-start at position (p - K) mod p's (reset-then-earlier; "
+                        "TrainConfig.restart_source)")
     g.add_argument("--end-task-at", type=float, default=None,
                    help="end a task after the first chunk in which every seed's training success is at least P "
                         "(default: off, every task runs its whole budget; TrainConfig.end_task_at)")

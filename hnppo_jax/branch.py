@@ -69,15 +69,15 @@ def _fired_restarts_start(config, progress: dict, upto: int) -> list:
     """For every restart recorded through position ``upto``: what ``config`` would begin it with (the
     attempt's number, which picks its keys, the start and the source slot). Two configs that agree on this
     list make the same restarted attempts."""
-    from hnppo_jax.train import restart_attempt, restart_source_slot
+    from hnppo_jax.train import restart_attempt, restart_plan
 
-    start = config.restart_task_start
     out = []
     for pos in range(upto + 1):
         for chunks in progress["restarts"][pos]:
             for c in chunks:
                 attempt = restart_attempt(config, c) if config.restart_every else None
-                slot = None if attempt is None else restart_source_slot(config, pos, attempt)
+                start, slot = ((config.restart_task_start, None) if attempt is None
+                               else restart_plan(config, pos, attempt))
                 out.append((pos, c, attempt, start, max(pos - 1, 0) if slot is None else slot))
     return out
 

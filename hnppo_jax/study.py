@@ -530,10 +530,16 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     on = {} if layout is None else {"layout": layout}
     # The task scheduling (restart, early end) shapes no program: every study shares the compiled programs.
     progs = agent_programs(config.without_schedule(), **on)
-    # A stall restart begins with its own task start (TrainConfig.restart_start), or the study's.
-    restart_config = config if config.restart_start is None else dataclasses.replace(
-        config, hnppo=dataclasses.replace(config.hnppo, task_start=config.restart_task_start))
-    restart_progs = progs if restart_config is config else agent_programs(restart_config.without_schedule(), **on)
+    # A stall restart begins with a task start of its own (TrainConfig.restart_start, train.restart_plan):
+    # per start, its config and programs, built when a restart first needs them.
+    start_programs = {config.hnppo.task_start: (config, progs)} if config.is_hn else {None: (config, progs)}
+
+    def programs_starting(start):
+        if start not in start_programs:
+            c = config.without_schedule()  # (its schedule's checks are of the study's own start)
+            c = dataclasses.replace(c, hnppo=dataclasses.replace(c.hnppo, task_start=start))
+            start_programs[start] = (c, agent_programs(c, **on))
+        return start_programs[start]
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
     evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)
@@ -641,8 +647,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
             stalled = np.asarray(train.stalled_seeds(config, c + 1, n_chunks, last))
             if stalled.any():
                 attempt = train.restart_attempt(config, c + 1)
-                source = train.restart_source_slot(config, pos, attempt)
-                again, _ = begin_task(restart_config, restart_progs, reset_envs, seeds_arr, agents, pos, task,
+                start, source = train.restart_plan(config, pos, attempt) if config.is_hn else (None, None)
+                again, _ = begin_task(*programs_starting(start), reset_envs, seeds_arr, agents, pos, task,
                                       attempt=attempt, source=source)
                 chosen = place(jnp.asarray(stalled), layout)
                 carry = select_seeds(chosen, again, carry)
@@ -651,7 +657,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                     restarts[s].append(c + 1)
                 log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} in "
                     f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
-                    f"(stall restart {attempt}"
+                    f"(stall restart {attempt}" + ("" if start is None else f", start {start}")
                     + (")" if source is None else f", from task {tasks[source]}'s network)"))
         agents = carry.agent
         if fresh:

@@ -51,7 +51,7 @@ FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
 
 
 # TrainConfig fields that only schedule chunks on the host (which task, when to restart or end it).
-RESTART_SOURCES = ("previous", "earlier")
+RESTART_SOURCES = ("previous", "earlier", "reset-then-earlier")
 SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_start", "restart_source", "end_task_at",
                    "carry_budget")
 
@@ -102,6 +102,14 @@ class TrainConfig:
     (docs/runs/probe-attempts). In the tasks 0-3 study with it (docs/runs/hnppo-earlier-0-3-3s) that seed
     opened the lever-pull pair on its third restart, the second from task 0, and every task reached 0.9 in
     every seed (A 0.981); a window of 6 chunks is at the edge of the 4-6 such a restart needs.
+    ``reset-then-earlier`` (with a ``restart_start`` other than the study's task start): restart 1 begins
+    with ``restart_start`` at the previous network, restart K >= 2 with the study's own task start at
+    position ``(p - K) mod p``'s network. Why: the two measured fixes need opposite first restarts. A push
+    door after the pull doors is found after an output reset of the previous network (the combined study,
+    docs/runs/hnppo-combined-0-5-3s: both stalled seeds on task 4 passed 0.9 within 1.4M steps of restart
+    1), and gets a budget of about two restarts; a lever-pull miss is fixed by an older network kept (the
+    earlier study), and its task gets the largest budget. So the reset goes first and the earlier networks,
+    kept, follow in turn.
 
     ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
     extension. A task ends after the first chunk in which every seed's training success is at least
@@ -198,6 +206,13 @@ class TrainConfig:
             if self.restart_task_start == "drawn":
                 raise ValueError("restart_source needs a restart start that begins at an earlier network "
                                  "(previous, previous-output-reset, ...), not 'drawn'")
+            if self.restart_source == "reset-then-earlier":
+                if self.restart_task_start == self.hnppo.task_start:
+                    raise ValueError("restart_source='reset-then-earlier' alternates two starts: set a "
+                                     f"restart_start other than the task start {self.hnppo.task_start!r}")
+                if self.hnppo.task_start == "drawn":
+                    raise ValueError("restart_source='reset-then-earlier' begins later restarts with the task "
+                                     "start at an earlier network: the task start cannot be 'drawn'")
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
@@ -355,9 +370,20 @@ def carried_chunks(config: TrainConfig, tasks, task_chunks: list[dict]) -> int:
 def restart_source_slot(config: TrainConfig, position: int, attempt: int) -> int | None:
     """The slot a stall restart ``attempt`` (>= 1) of the task at ``position`` starts from under
     ``config.restart_source`` (None: the task start's own, the previous slot)."""
+    return restart_plan(config, position, attempt)[1]
+
+
+def restart_plan(config: TrainConfig, position: int, attempt: int) -> tuple[str, int | None]:
+    """``(task_start, source_slot)`` of stall restart ``attempt`` (>= 1) of the task at ``position``: the
+    HN-PPO task start it begins with and the earlier slot whose network that start reads (None: the
+    previous slot, as the first attempt), under ``config.restart_source``."""
     if config.restart_source == "previous" or position < 1 or attempt < 1:
-        return None
-    return (position - 1 - attempt) % position
+        return config.restart_task_start, None
+    if config.restart_source == "earlier":
+        return config.restart_task_start, (position - 1 - attempt) % position
+    if attempt == 1:  # reset-then-earlier
+        return config.restart_task_start, None
+    return config.hnppo.task_start, (position - attempt) % position
 
 
 def agent_slot(config: TrainConfig, position: int) -> int:

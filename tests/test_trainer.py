@@ -1066,6 +1066,43 @@ def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_sta
     assert got["env_steps_per_task"] == [2 * 64, 4 * 64] and len(got["curves"][1]["env_steps"]) == 4
 
 
+def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path, capsys):
+    """--restart-source reset-then-earlier: restart 1 is the --restart-start at the previous network (the same
+    numbers as the plain restart with that start), restart K >= 2 the task start at position (p - K) mod p's
+    network (at position 2, restart 2: task 0's, kept), so task 2's third chunk differs and nothing before it
+    does. Settings where the two starts are one, or the task start is drawn, are refused."""
+    from hnppo_jax import train
+
+    restart = ["--tasks", "0-2", "--updates-per-task", "2,2,3,2,2,2", "--task-start", "previous",
+               "--restart-every", "1", "--restart-below", "1", "--restart-start", "previous-output-reset"]
+    plain, alternating = tmp_path / "plain", tmp_path / "alternating"
+    _run(plain, "hnppo", *restart)
+    _run(alternating, "hnppo", *restart, "--restart-source", "reset-then-earlier")
+    plain, alternating = _load(plain), _load(alternating)
+    assert alternating["config"]["restart_source"] == "reset-then-earlier"
+    assert alternating["restarts"] == plain["restarts"] == [[[1], [1]], [[1], [1]], [[1, 2], [1, 2]]]
+    assert alternating["curves"][:2] == plain["curves"][:2]
+    for s in range(2):
+        assert alternating["curves"][2]["reward"][s][:2] == plain["curves"][2]["reward"][s][:2]
+    assert any(alternating["curves"][2]["reward"][s][2] != plain["curves"][2]["reward"][s][2] for s in range(2))
+    cfg = _config("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
+                  "--restart-start", "previous-output-reset", "--restart-source", "reset-then-earlier")
+    plans = [train.restart_plan(cfg, p, k) for p, k in ((0, 1), (0, 2), (1, 1), (1, 2), (2, 1), (2, 2), (2, 3),
+                                                        (4, 1), (4, 2), (4, 5))]
+    reset, kept = "previous-output-reset", "previous"
+    assert plans == [(reset, None), (reset, None), (reset, None), (kept, 0), (reset, None), (kept, 0), (kept, 1),
+                     (reset, None), (kept, 2), (kept, 3)]
+    assert train.restart_source_slot(cfg, 4, 2) == 2
+    for argv, message in ((("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
+                            "--restart-source", "reset-then-earlier"), "other than the task start"),
+                          (("--method", "hnppo", "--restart-every", "2", "--task-start", "drawn",
+                            "--restart-start", "previous", "--restart-source", "reset-then-earlier"),
+                           "cannot be 'drawn'")):
+        with pytest.raises(SystemExit):
+            _config(*argv)
+        assert message in capsys.readouterr().err, argv
+
+
 def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, capsys):
     """--restart-source earlier: restart K of the task at position p starts from position (p - 1 - K) mod p.
     At position 1 that is the previous task anyway (the same numbers as the plain restart); at position 2 the
@@ -1088,7 +1125,7 @@ def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, c
     assert [train.restart_source_slot(cfg, p, k) for p, k in ((0, 1), (1, 1), (2, 1), (2, 2), (4, 1), (4, 4))] == \
         [None, 0, 0, 1, 2, 3]
     assert train.restart_source_slot(dataclasses.replace(cfg, restart_source="previous"), 4, 1) is None
-    assert set(train.RESTART_SOURCES) == {"previous", "earlier"}
+    assert set(train.RESTART_SOURCES) == {"previous", "earlier", "reset-then-earlier"}
     for argv, message in ((("--method", "hnppo", "--task-start", "previous", "--restart-source", "earlier"),
                            "set restart_every too"),
                           (("--method", "ppo-finetune", "--restart-every", "2", "--restart-source", "earlier"),
