@@ -86,8 +86,9 @@ def main(argv=None):
     from hnppo_jax import study as study_lib
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
-    # The study's own config, rebuilt from its recorded fields, with the task start replaced.
-    config = study_lib.config_from_study(study)
+    # The study's own config, rebuilt from its recorded fields, with the task start replaced; without its
+    # schedule (a probe restarts nothing, and a restart's checks are of the study's own task start).
+    config = study_lib.config_from_study(study).without_schedule()
     study_config = config
     try:
         hn = dataclasses.replace(config.hnppo, task_start=args.task_start, start_keep=(

@@ -109,7 +109,8 @@ class TrainConfig:
     docs/runs/hnppo-combined-0-5-3s: both stalled seeds on task 4 passed 0.9 within 1.4M steps of restart
     1), and gets a budget of about two restarts; a lever-pull miss is fixed by an older network kept (the
     earlier study), and its task gets the largest budget. So the reset goes first and the earlier networks,
-    kept, follow in turn.
+    kept, follow in turn. (K counts restart windows, as the restart's keys do: a seed that first stalls in
+    window 2 begins with the earlier network, not the reset.)
 
     ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
     extension. A task ends after the first chunk in which every seed's training success is at least

@@ -1085,6 +1085,13 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
     for s in range(2):
         assert alternating["curves"][2]["reward"][s][:2] == plain["curves"][2]["reward"][s][:2]
     assert any(alternating["curves"][2]["reward"][s][2] != plain["curves"][2]["reward"][s][2] for s in range(2))
+    # The probe of such a study: restart 1 of task 2 (the reset start, attempt 1's keys) repeats its chunk.
+    from experiments import probe_task_start
+
+    probe = probe_task_start.main([str(tmp_path / "alternating"), "--after-task", "1", "--task-start",
+                                   "previous-output-reset", "--attempts", "1", "--chunks", "1"])
+    assert probe["curve"][0]["reward"] == pytest.approx(
+        [alternating["curves"][2]["reward"][s][1] for s in range(2)], rel=1e-6)
     cfg = _config("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
                   "--restart-start", "previous-output-reset", "--restart-source", "reset-then-earlier")
     plans = [train.restart_plan(cfg, p, k) for p, k in ((0, 1), (0, 2), (1, 1), (1, 2), (2, 1), (2, 2), (2, 3),
