@@ -8,6 +8,24 @@ from hnppo_jax.ppo_agent import PPO_BASELINE_LOSS
 
 
 @dataclasses.dataclass(frozen=True)
+class HNSchedule:
+    """The host-side task schedule (``TrainConfig``'s ``SCHEDULE_FIELDS`` and the budgets they move) that a
+    preset gives the HN-PPO methods that start a task from an earlier network (``hnppo``, ``hnppo-fc``).
+    The fresh-per-task and fine-tuning baselines keep the preset's own ``updates_per_task`` and no schedule.
+    Every field can be overridden by its flag."""
+
+    updates_per_task: tuple[int, ...]
+    restart_every: int = 0
+    restart_start: str | None = None
+    restart_source: str = "previous"
+    end_task_at: float | None = None
+    carry_budget: bool = False
+
+
+HN_SCHEDULED = ("hnppo", "hnppo-fc")  # the methods a preset's HNSchedule applies to
+
+
+@dataclasses.dataclass(frozen=True)
 class Preset:
     """Budget and batch shape. ``updates_per_task`` is per task id (0..5); ``eval_every`` updates make
     one learning-curve period (and one compiled host-side chunk)."""
@@ -32,6 +50,8 @@ class Preset:
     hnppo_hnet_init: str | None = None
     hnppo_update_rule: str | None = None
     hnppo_task_start: str | None = None
+    hnppo_critic_start: str | None = None  # the generated critic's start (hnppo only: hnppo-fc has none)
+    hn_schedule: HNSchedule | None = None
     # HN-PPO's loss (None: the paper's, hnppo.HNPPO_LOSS): a hnppo.ppo.PPOLossConfig
     hnppo_loss: object | None = None
     doc: str = ""

@@ -37,7 +37,7 @@ import sys
 from pathlib import Path
 
 
-from experiments.presets import PRESETS
+from experiments.presets import HN_SCHEDULED, PRESETS
 from hnppo_jax.hnppo import CRITIC_STARTS, TASK_STARTS
 
 METHOD_CHOICES = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
@@ -139,6 +139,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--end-task-at", type=float, default=None,
                    help="end a task after the first chunk in which every seed's training success is at least P "
                         "(default: off, every task runs its whole budget; TrainConfig.end_task_at)")
+    g.add_argument("--no-schedule", action="store_true",
+                   help="hnppo/hnppo-fc: leave out the preset's task schedule (its per-task budgets, stall "
+                        "restart and early end; presets.HNSchedule): the baselines' budgets, every task run "
+                        "whole; the schedule's flags still apply")
     g.add_argument("--carry-budget", action="store_true", default=None,
                    help="with --end-task-at: the chunks a task leaves unspent are added to the next task's "
                         "budget (TrainConfig.carry_budget)")
@@ -245,7 +249,17 @@ def build_config(args, parser):
     num_envs = pick(args.num_envs, pre.num_envs)
     rollout = pick(args.rollout_steps, pre.rollout_steps)
     eval_every = pick(args.eval_every, pre.eval_every)
-    ups = pre.updates_per_task
+    # The preset's schedule for the HN methods that start from an earlier network (presets.HNSchedule).
+    sched = None if args.no_schedule or method not in HN_SCHEDULED else pre.hn_schedule
+    ups = pre.updates_per_task if sched is None else sched.updates_per_task
+    restart_every = pick(args.restart_every, 0 if sched is None else sched.restart_every)
+    # A restart turned off by the flag takes none of the preset's restart settings with it.
+    restart_start = args.restart_start if sched is None or not restart_every else pick(args.restart_start,
+                                                                                        sched.restart_start)
+    restart_source = pick(args.restart_source, "previous" if sched is None or not restart_every
+                          else sched.restart_source)
+    end_task_at = args.end_task_at if sched is None else pick(args.end_task_at, sched.end_task_at)
+    carry_budget = bool(args.carry_budget) or (sched is not None and sched.carry_budget)
     if args.updates_per_task is not None:
         ups = args.updates_per_task * (len(ups) if len(args.updates_per_task) == 1 else 1)
     elif args.steps_per_task is not None:  # rounded up to whole updates, then to whole eval periods
@@ -288,7 +302,8 @@ def build_config(args, parser):
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
             task_start=pick(args.task_start, hn_default.task_start),
-            critic_start=pick(args.critic_start, hn_default.critic_start),
+            critic_start=pick(args.critic_start, pick(pre.hnppo_critic_start, hn_default.critic_start)
+                              if method == "hnppo" else hn_default.critic_start),
             transfer_threshold=pick(args.transfer_threshold, hn_default.transfer_threshold),
             start_keep=pick(args.start_keep, hn_default.start_keep),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
@@ -314,9 +329,9 @@ def build_config(args, parser):
             eval_worlds=pick(args.eval_worlds, pre.eval_worlds), gamma=pick(args.gamma, 0.99),
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
             eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
-            restart_every=pick(args.restart_every, 0), restart_below=pick(args.restart_below, 0.01),
-            restart_start=args.restart_start, restart_source=pick(args.restart_source, "previous"),
-            end_task_at=args.end_task_at, carry_budget=bool(args.carry_budget))
+            restart_every=restart_every, restart_below=pick(args.restart_below, 0.01),
+            restart_start=restart_start, restart_source=restart_source,
+            end_task_at=end_task_at, carry_budget=carry_budget)
     except ValueError as exc:
         parser.error(str(exc))
     return config

@@ -552,6 +552,40 @@ def test_presets_carry_their_hnppo_optimizer():
     assert cpu.loss == CPU.hnppo_loss and cpu.loss.ent_coef == 0.0
 
 
+def test_a_presets_hn_schedule_reaches_the_hn_methods_only(monkeypatch, capsys):
+    """presets.HNSchedule: hnppo and hnppo-fc (and its beta-0 form) take its budgets, restart and early end;
+    the generated critic's start reaches hnppo only; ppo, ppo-finetune and hnppo-fresh keep the preset's own
+    budgets and no schedule. Each flag wins over its field, --restart-every 0 drops the preset's restart
+    start and source with it, and --no-schedule drops it all."""
+    from experiments import presets
+
+    sched = presets.HNSchedule(updates_per_task=(2, 2, 4, 2, 2, 2), restart_every=1,
+                               restart_start="previous-output-reset", restart_source="reset-then-earlier",
+                               end_task_at=0.9, carry_budget=True)
+    monkeypatch.setitem(presets.PRESETS, "sched", dataclasses.replace(
+        presets.SMOKE, name="sched", hnppo_task_start="previous", hnppo_critic_start="reset", hn_schedule=sched))
+    fields = lambda c: (c.updates_per_task, c.restart_every, c.restart_start, c.restart_source, c.end_task_at,
+                        c.carry_budget)
+    scheduled = fields(sched)  # (the schedule has TrainConfig's names)
+    assert scheduled == ((2, 2, 4, 2, 2, 2), 1, "previous-output-reset", "reset-then-earlier", 0.9, True)
+    hn, fc, fc0 = (_config("--method", m, "--preset", "sched") for m in ("hnppo", "hnppo-fc", "hnppo-fc-beta0"))
+    assert fields(hn) == fields(fc) == fields(fc0) == scheduled
+    assert (hn.hnppo.critic_start, fc.hnppo.critic_start) == ("reset", "previous")
+    for m in ("ppo", "ppo-finetune", "hnppo-fresh"):
+        assert fields(_config("--method", m, "--preset", "sched")) == ((2,) * 6, 0, None, "previous", None, False), m
+    flagged = _config("--method", "hnppo", "--preset", "sched", "--restart-every", "2", "--end-task-at", "0.5",
+                      "--updates-per-task", "4", "--restart-source", "earlier", "--critic-start", "previous")
+    assert fields(flagged) == ((4,) * 6, 2, "previous-output-reset", "earlier", 0.5, True)
+    assert flagged.hnppo.critic_start == "previous"
+    off = _config("--method", "hnppo", "--preset", "sched", "--restart-every", "0")
+    assert fields(off) == ((2, 2, 4, 2, 2, 2), 0, None, "previous", 0.9, True)
+    none = _config("--method", "hnppo", "--preset", "sched", "--no-schedule")
+    assert fields(none) == ((2,) * 6, 0, None, "previous", None, False) and none.hnppo.critic_start == "reset"
+    with pytest.raises(SystemExit):  # a restart start without a restart, given by hand
+        _config("--method", "hnppo", "--preset", "sched", "--no-schedule", "--restart-start", "previous")
+    assert "set restart_every too" in capsys.readouterr().err
+
+
 def test_partial_results_of_a_finished_study_equal_its_results(runs, tmp_path, capsys):
     from experiments import partial_results
 
