@@ -87,20 +87,36 @@ PAPER = Preset(
 # reg_loss under the output rule. The stall restart (TrainConfig.restart_every) stays off: with it and 3.54M
 # steps per lever door, the push doors were learned in 3/3 seeds each but the pull doors in none of 18
 # attempts (A 0.665 against 0.695 without it; docs/runs/hnppo-restart-0-5-3s, README "When the lever doors
-# are found"). The early end of a solved task (TrainConfig.end_task_at / carry_budget) stays off until its
-# study is in: it only moves budget between tasks. The critic reset (HNPPOConfig.critic_start) with it gave
-# A 0.826 in one 3-seed study (docs/runs/hnppo-critic-0-5-3s), and with a restart into the output reset
-# (TrainConfig.restart_start) A 0.870, every push door in 3/3 seeds (docs/runs/hnppo-combined-0-5-3s). The
-# preset waits for the restart from the earlier networks (TrainConfig.restart_source), which targets the one
-# seed in three that misses the lever-pull pair in every study: the next six-task study adds it. `--update-rule paper` restores the paper's step; on this preset pass
-# `--lr 2e-6 --adam-flavor optax --hnet-init torch` with it for the previous cpu settings.
+# are found").
+#
+# The HN schedule (HNSchedule, for hnppo and hnppo-fc; the baselines keep 144 updates per task and no
+# schedule, `--no-schedule` drops it): each task ends after the first chunk in which every seed's training
+# success is >= 0.9 and passes its unspent chunks on (TrainConfig.end_task_at, carry_budget), budgets of
+# 144 / 144 / 240 / 192 / 168 / 168 updates (17.3M policy steps per seed at most, 1,056 updates against the
+# baselines' 864-1,008), the generated critic reset to PPO's init at every task (hnppo's critic_start), and a
+# stall restart every 6 chunks: restart 1 with the output reset of the previous network, restart K >= 2 with
+# position (p - K) mod p's network kept (TrainConfig.restart_source "reset-then-earlier"). Why, study by study
+# (3 seeds each, README "Results so far"): the critic reset lifted A from 0.737 to 0.826
+# (docs/runs/hnppo-critic-0-5-3s); a restart into the output reset opened every push door in 3/3 seeds
+# (A 0.870, docs/runs/hnppo-combined-0-5-3s), but the seed that missed the first lever-pull door missed it
+# from its task-1 network in every key draw and found it from its task-0 network (docs/runs/probe-attempts);
+# a restart from the earlier networks opened the lever-pull pair in every seed (A 0.981 over tasks 0-3,
+# docs/runs/hnppo-earlier-0-3-3s); this schedule, both in one, gave every task >= 0.94 in every seed
+# after training (docs/runs/hnppo-alternate-0-5-3s). `--update-rule paper` restores the paper's step; on
+# this preset pass `--lr 2e-6 --adam-flavor optax --hnet-init torch --no-schedule --critic-start previous`
+# with it for the first cpu settings.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6,
              epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
              hnppo_adam_flavor="torch", hnppo_lr=1e-3, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
              hnppo_critic_lr=1e-3, hnppo_hnet_init="bias", hnppo_update_rule="output",
-             hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS,
+             hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS, hnppo_critic_start="reset",
+             hn_schedule=HNSchedule(updates_per_task=(144, 144, 240, 192, 168, 168), restart_every=6,
+                                    restart_start="previous-output-reset", restart_source="reset-then-earlier",
+                                    end_task_at=0.9, carry_budget=True),
              doc="HN-PPO with the output update rule, the bias init and the previous-task start (PPO's Adam, lr "
-                 "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3); throughput: python -m experiments.bench_train "
+                 "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3), its task "
+                 "schedule (early end at 0.9, budget carried, stall restarts: reset, then earlier networks) "
+                 "and the critic reset; throughput: python -m experiments.bench_train "
                  "(docs/BENCHMARKS.md).")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).

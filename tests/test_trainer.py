@@ -581,6 +581,12 @@ def test_a_presets_hn_schedule_reaches_the_hn_methods_only(monkeypatch, capsys):
     assert fields(off) == ((2, 2, 4, 2, 2, 2), 0, None, "previous", 0.9, True)
     none = _config("--method", "hnppo", "--preset", "sched", "--no-schedule")
     assert fields(none) == ((2,) * 6, 0, None, "previous", None, False) and none.hnppo.critic_start == "reset"
+    # The cpu preset's schedule is the six-task study's flags (docs/runs/hnppo-alternate-0-5-3s): one config.
+    study_flags = ("--critic-start", "reset", "--task-start", "previous", "--restart-every", "6", "--restart-start",
+                   "previous-output-reset", "--restart-source", "reset-then-earlier", "--end-task-at", "0.9",
+                   "--carry-budget", "--updates-per-task", "144,144,240,192,168,168")
+    assert _config("--method", "hnppo") == _config("--method", "hnppo", "--no-schedule", *study_flags)
+    assert _config("--method", "ppo").updates_per_task == (144,) * 6
     with pytest.raises(SystemExit):  # a restart start without a restart, given by hand
         _config("--method", "hnppo", "--preset", "sched", "--no-schedule", "--restart-start", "previous")
     assert "set restart_every too" in capsys.readouterr().err
@@ -1134,11 +1140,11 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
     assert plans == [(reset, None), (reset, None), (reset, None), (kept, 0), (reset, None), (kept, 0), (kept, 1),
                      (reset, None), (kept, 2), (kept, 3)]
     assert train.restart_source_slot(cfg, 4, 2) == 2
-    for argv, message in ((("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
+    for argv, message in ((("--method", "hnppo", "--no-schedule", "--restart-every", "2", "--task-start", "previous",
                             "--restart-source", "reset-then-earlier"), "other than the task start"),
-                          (("--method", "hnppo", "--restart-every", "2", "--task-start", "drawn",
-                            "--restart-start", "previous", "--restart-source", "reset-then-earlier"),
-                           "cannot be 'drawn'")):
+                          (("--method", "hnppo", "--no-schedule", "--critic-start", "previous", "--restart-every", "2",
+                            "--task-start", "drawn", "--restart-start", "previous", "--restart-source",
+                            "reset-then-earlier"), "cannot be 'drawn'")):
         with pytest.raises(SystemExit):
             _config(*argv)
         assert message in capsys.readouterr().err, argv
@@ -1167,12 +1173,12 @@ def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, c
         [None, 0, 0, 1, 2, 3]
     assert train.restart_source_slot(dataclasses.replace(cfg, restart_source="previous"), 4, 1) is None
     assert set(train.RESTART_SOURCES) == {"previous", "earlier", "reset-then-earlier"}
-    for argv, message in ((("--method", "hnppo", "--task-start", "previous", "--restart-source", "earlier"),
-                           "set restart_every too"),
+    for argv, message in ((("--method", "hnppo", "--no-schedule", "--task-start", "previous", "--restart-source",
+                            "earlier"), "set restart_every too"),
                           (("--method", "ppo-finetune", "--restart-every", "2", "--restart-source", "earlier"),
                            "starts from none"),
-                          (("--method", "hnppo", "--restart-every", "2", "--task-start", "drawn",
-                            "--restart-source", "earlier"), "not 'drawn'")):
+                          (("--method", "hnppo", "--no-schedule", "--critic-start", "previous", "--restart-every", "2",
+                            "--task-start", "drawn", "--restart-source", "earlier"), "not 'drawn'")):
         with pytest.raises(SystemExit):
             _config(*argv)
         assert message in capsys.readouterr().err, argv
