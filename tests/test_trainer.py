@@ -1317,3 +1317,39 @@ def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
     # position 0 has no earlier network: the same either way; position 2, attempt 1: task 1's vs task 0's
     assert branch._fired_restarts_start(previous, progress, 1) == branch._fired_restarts_start(earlier, progress, 1)
     assert branch._fired_restarts_start(previous, progress, 2) != branch._fired_restarts_start(earlier, progress, 2)
+
+
+def test_compare_runs_each_method_as_run_cl_does_then_reports_and_resumes(runs, tmp_path, capsys):
+    """experiments.compare: each method's study is run_cl's own (the same numbers as the fixture's), the report
+    and compare.json come after; a second call resumes the finished studies (same numbers, no training). A
+    bad method list, a bad flag or a folder holding another study stops it before anything is written."""
+    from experiments import compare
+
+    _, outs = runs
+    argv = ["--methods", "ppo,hnppo", "--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--quiet"]
+    out = tmp_path / "cmp"
+    got = compare.main([*argv, "--out", str(out)])
+    for m in ("ppo", "hnppo"):
+        assert _numbers(_load(out / m)) == _numbers(_load(outs[m])), m
+    assert "cmp/ppo" in (out / "RESULTS.md").read_text() and (out / "curves.png").is_file()
+    summary = json.loads((out / "compare.json").read_text())["summary"]
+    assert summary["hnppo"]["accuracy"] == got["results"]["hnppo"]["metrics"]["mean"]["accuracy"]
+    again = compare.main([*argv, "--out", str(out)])
+    assert _numbers(again["results"]["hnppo"]) == _numbers(got["results"]["hnppo"])
+    assert "--resume" in compare.method_argv(compare.build_parser().parse_args([*argv, "--out", str(out)]), "ppo")
+    capsys.readouterr()
+    for bad, message in ((["--methods", "ppo,sac"], "unknown sac"), (["--methods", "ppo,ppo"], "twice"),
+                         (["--methods", ","], "names no method"), (["--methods", "ppo", "--preset", "huge"],
+                                                                   "unknown preset")):
+        with pytest.raises(SystemExit):
+            compare.main([*argv, *bad, "--out", str(tmp_path / "never")])
+        assert message in capsys.readouterr().err, bad
+    assert not (tmp_path / "never").exists()
+    # hnppo's folder holds another study (other seeds): refused before ppo's study is begun
+    other = tmp_path / "other"
+    (other / "hnppo").mkdir(parents=True)
+    study = json.loads((out / "hnppo" / "study.json").read_text())
+    (other / "hnppo" / "study.json").write_text(json.dumps({**study, "seeds": [5, 6]}))
+    with pytest.raises(SystemExit):
+        compare.main([*argv, "--out", str(other)])
+    assert "holds a different study" in capsys.readouterr().err and not (other / "ppo").exists()
