@@ -83,11 +83,12 @@ PAPER = Preset(
 # PPO's narrowed to -0.6..-1.1. Why not the paper's rule on this budget: it is normalized
 # gradient descent with a fixed small step that needed ~940k minibatch steps per task (this budget has
 # 9,216), and with plain Adam on every hypernetwork weight the head's per-entry normalization moves every
-# task together (the tuning runs in docs/runs/tune-task0; SPEC section 7). beta only scales the reported
-# reg_loss under the output rule. The stall restart (TrainConfig.restart_every) stays off: with it and 3.54M
-# steps per lever door, the push doors were learned in 3/3 seeds each but the pull doors in none of 18
-# attempts (A 0.665 against 0.695 without it; docs/runs/hnppo-restart-0-5-3s, README "When the lever doors
-# are found").
+# task together (the tuning runs in docs/runs/tune-task0; SPEC section 7). Under the output rule beta > 0
+# holds the earlier tasks exactly (its size only scales the reported reg_loss) and beta = 0 (hnppo-fc-beta0,
+# the paper's ablation) holds none. A stall restart into the same start alone did not help: with it and
+# 3.54M steps per lever door, the push doors were learned in 3/3 seeds each but the lever-pull doors in none
+# of 18 attempts (A 0.665 against 0.695 without it; docs/runs/hnppo-restart-0-5-3s, README "When the lever
+# doors are found"); the schedule below restarts into other starts.
 #
 # The HN schedule (HNSchedule, for hnppo and hnppo-fc; the baselines keep 144 updates per task and no
 # schedule, `--no-schedule` drops it): each task ends after the first chunk in which every seed's training

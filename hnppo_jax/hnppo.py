@@ -69,7 +69,10 @@ class HNPPOConfig:
     generated network's own optimizer (PPO's: clip, then Adam over the generated numbers), solves its step
     into the head with the earlier tasks' outputs held at their targets (``head_ridge``: the solve's
     relative ridge), and keeps the hidden layers and embeddings fixed (``head_lr``/``embedding_lr`` do not
-    apply; beta only scales the reported ``reg_loss``, which the solve drives to ~0).
+    apply). There beta > 0 holds the earlier tasks exactly (its size only scales the reported ``reg_loss``,
+    which the solve drives to ~0), and beta = 0, the paper's regularizer-free ablation, holds none: the
+    solve realizes the current task's step alone and the earlier tasks' outputs move with the shared head,
+    at every step and at a task start (``_start_at_previous``), as they would without the regularizer.
 
     ``task_start``: where a new task's generated network starts. ``drawn`` (the reference): wherever the
     hypernetwork maps the new N(0, 1) embedding (after training, a blend of the earlier tasks' weights that
@@ -360,7 +363,8 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     features = last_hidden(theta, embeddings)
     outputs = features @ kernel + bias
     slots = jnp.arange(embeddings.shape[0])
-    earlier = slots < task_id
+    # beta = 0 (the ablation) holds no earlier task, here as in the output rule's step.
+    earlier = (slots < task_id) & (config.beta > 0)
     current = slots == task_id
     last = jnp.maximum(task_id - 1, 0)
     previous = targets[last if source is None else jnp.clip(jnp.asarray(source, jnp.int32), 0, last)]
@@ -520,8 +524,10 @@ def make_head_session(config: HNPPOConfig, loss_fn: LossFn | None = None) -> tup
         return loss_fn(generated["actor"], critic_params, batch)
 
     def slots_of(state):
+        # The earlier tasks the solve holds at their targets: all of them, or none for beta = 0 (the paper's
+        # regularizer-free ablation: their outputs then move with the shared head).
         slots = jnp.arange(state.embeddings.shape[0])
-        earlier = jnp.logical_and(state.target_mask, slots < state.task_id)
+        earlier = jnp.logical_and(state.target_mask, slots < state.task_id) & (config.beta > 0)
         return earlier, slots == state.task_id
 
     def open_session(state: HNPPOState) -> HeadSession:

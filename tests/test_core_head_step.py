@@ -120,7 +120,7 @@ def test_solve_head_step_meets_every_active_row_and_is_minimum_norm():
 def _output_config(generated_critic=True, **kw):
     return HNPPOConfig(network=TINY, generated_critic=generated_critic, hypernet_hidden=(16, 16), max_tasks=3,
                        hnet_init="bias", update_rule="output", lr=1e-3, max_grad_norm=0.5, adam_flavor="torch",
-                       beta=5.0, **kw)
+                       **{"beta": 5.0, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -185,6 +185,32 @@ def test_output_rule_holds_earlier_tasks_and_learns_the_new_one(output_rule):
     np.testing.assert_array_equal(np.asarray(state.theta["hidden_0"]["kernel"]),
                                   np.asarray(theta0["hidden_0"]["kernel"]))
     assert float(jnp.max(jnp.abs(state.theta["head"]["kernel"] - theta0["head"]["kernel"]))) > 0
+
+
+def test_output_rule_at_beta_0_holds_no_earlier_task():
+    """beta = 0 under the output rule (the paper's regularizer-free ablation): the task start and every step
+    realize the current task's change alone, so the earlier tasks' outputs leave their targets, while the
+    current task gets the same generated network at its start (the previous task's) and moves."""
+    held = _output_config(task_start="previous")
+    free = _output_config(task_start="previous", beta=0.0)
+    runs = {}
+    for name, cfg in (("held", held), ("free", free)):
+        step, start = jax.jit(make_update_step(cfg)), jax.jit(lambda st, t, k, c=cfg: start_task(st, t, k, c))
+        state = _two_tasks_then_the_third(cfg, step, start, batch_seed=20)
+        at_start = jax.vmap(lambda e: hypernet_apply(state.theta, e, cfg.hypernet_spec))(state.embeddings)
+        for i in range(5):
+            state, m = step(state, _batch(jax.random.PRNGKey(40 + i)))
+        after = jax.vmap(lambda e: hypernet_apply(state.theta, e, cfg.hypernet_spec))(state.embeddings)
+        runs[name] = (state, at_start, after, m)
+    for name in ("held", "free"):  # task 2 starts at task 1's recorded network either way
+        state, at_start, _, _ = runs[name]
+        np.testing.assert_allclose(np.asarray(at_start[2]), np.asarray(state.targets[1]), atol=2e-5)
+    state, at_start, after, m = runs["free"]
+    drift = float(jnp.max(jnp.abs(after[:2] - state.targets[:2])))
+    assert drift > 1e-3 and float(m["reg_loss"]) == 0.0
+    assert float(jnp.max(jnp.abs(after[2] - at_start[2]))) > 1e-3
+    state, _, after, _ = runs["held"]
+    np.testing.assert_allclose(np.asarray(after[:2]), np.asarray(state.targets[:2]), atol=2e-5)
 
 
 def test_output_rule_skips_a_nonfinite_step(output_rule):
