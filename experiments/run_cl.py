@@ -136,14 +136,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "task's in turn (earlier), or restart 1 with --restart-start at the previous network and "
                         "restart K >= 2 with --task-start at position (p - K) mod p's (reset-then-earlier; "
                         "TrainConfig.restart_source)")
-    g.add_argument("--end-task-at", type=float, default=None,
+    g.add_argument("--end-task-at", type=_rate_or_off, default=None,
                    help="end a task after the first chunk in which every seed's training success is at least P "
-                        "(default: off, every task runs its whole budget; TrainConfig.end_task_at)")
+                        "(default: off, every task runs its whole budget, or the preset's HN schedule's; 'off' "
+                        "drops that; TrainConfig.end_task_at)")
     g.add_argument("--no-schedule", action="store_true",
                    help="hnppo/hnppo-fc: leave out the preset's task schedule (its per-task budgets, stall "
                         "restart and early end; presets.HNSchedule): the baselines' budgets, every task run "
                         "whole; the schedule's flags still apply")
-    g.add_argument("--carry-budget", action="store_true", default=None,
+    g.add_argument("--carry-budget", action=argparse.BooleanOptionalAction, default=None,
                    help="with --end-task-at: the chunks a task leaves unspent are added to the next task's "
                         "budget (TrainConfig.carry_budget)")
     for flag, typ in [("--num-envs", int), ("--rollout-steps", int),
@@ -169,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="value loss: max (PPO's) or clipped_mse (the HN-PPO reference's)")
     g.add_argument("--task-start", choices=TASK_STARTS, default=None,
                    help="HN-PPO: a new task's generated network starts where its drawn embedding maps (drawn, "
-                        "the reference), at the previous task's network (previous; head solve, earlier tasks held), there "
+                        "the reference), at the previous task's network (previous; head solve, earlier tasks held at beta > 0), there "
                         "with the actor's output layer at PPO's init (previous-output-reset), the previous actor shrunk "
                         "toward a fresh init by --start-keep (previous-shrink-perturb), or, per seed, previous "
                         "when that network already opens the new door on training worlds, else the output reset "
@@ -200,6 +201,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--stop-after-task", type=int, default=None, help=argparse.SUPPRESS)  # tests: interrupt
     return p
+
+
+def _rate_or_off(text: str):
+    """--end-task-at's type: a success rate, or 'off' (no early end, whatever the preset's schedule says)."""
+    if text == "off":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--end-task-at takes a success rate or 'off', got {text!r}") from None
 
 
 def _positive(parser, name, value):
@@ -259,7 +270,9 @@ def build_config(args, parser):
     restart_source = pick(args.restart_source, "previous" if sched is None or not restart_every
                           else sched.restart_source)
     end_task_at = args.end_task_at if sched is None else pick(args.end_task_at, sched.end_task_at)
-    carry_budget = bool(args.carry_budget) or (sched is not None and sched.carry_budget)
+    if end_task_at == "off":  # the preset schedule's early end (and its carry) dropped
+        end_task_at = None
+    carry_budget = pick(args.carry_budget, sched is not None and sched.carry_budget and end_task_at is not None)
     if args.updates_per_task is not None:
         ups = args.updates_per_task * (len(ups) if len(args.updates_per_task) == 1 else 1)
     elif args.steps_per_task is not None:  # rounded up to whole updates, then to whole eval periods
@@ -309,7 +322,7 @@ def build_config(args, parser):
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
             parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
-        if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, args.restart_start):
+        if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, restart_start):
             parser.error("--start-keep applies to the previous-shrink-perturb start (--task-start or "
                          f"--restart-start), not {hn.task_start!r}")
         ppo_loss = dataclasses.replace(
@@ -361,8 +374,15 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
         old, new = study_identity(old), study_identity(record)
         if old != new:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            if "config" in diff and isinstance(old.get("config"), dict) and isinstance(new.get("config"), dict):
+                oc, nc = old["config"], new["config"]  # name the config's own fields that differ
+                diff = [d for d in diff if d != "config"] + sorted(
+                    f"config.{k}" for k in set(oc) | set(nc) if oc.get(k) != nc.get(k))
+            hint = ("; a study run before the cpu preset's HN schedule repeats with --no-schedule --critic-start "
+                    "previous" if any(d.startswith(("config.restart", "config.end_task", "config.carry",
+                                                    "config.updates", "config.hnppo")) for d in diff) else "")
             parser.error(f"--out {out} holds a different study (differs in {', '.join(diff)}); "
-                         "choose another --out")
+                         f"choose another --out{hint}")
         if not resume:
             parser.error(f"--out {out} already holds this study; pass --resume to continue it or choose another --out")
     elif out.is_dir() and any(not p.name.endswith(".tmp") for p in out.iterdir()) and not resume:

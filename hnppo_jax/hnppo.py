@@ -72,7 +72,9 @@ class HNPPOConfig:
     apply). There beta > 0 holds the earlier tasks exactly (its size only scales the reported ``reg_loss``,
     which the solve drives to ~0), and beta = 0, the paper's regularizer-free ablation, holds none: the
     solve realizes the current task's step alone and the earlier tasks' outputs move with the shared head,
-    at every step and at a task start (``_start_at_previous``), as they would without the regularizer.
+    as they would without the regularizer. Under either rule, a start other than ``drawn`` at beta = 0
+    holds none either (``_start_at_previous``). (Before this, the output rule held them at any beta, so an
+    output-rule study at beta = 0 recorded earlier trained as hnppo-fc did: do not resume one.)
 
     ``task_start``: where a new task's generated network starts. ``drawn`` (the reference): wherever the
     hypernetwork maps the new N(0, 1) embedding (after training, a blend of the earlier tasks' weights that
@@ -357,7 +359,7 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     network (with ``reset_output``, a bool or traced flag: its actor output layer at PPO's init, drawn from
     ``key``; with ``task_start="previous-shrink-perturb"``: its actor interpolated toward that draw by
     ``start_keep``; with ``config.critic_start="reset"``: its critic at PPO's init, from the same draw) while every
-    earlier task keeps its own; unchanged for task 0. ``source`` (None: ``task_id - 1``): the earlier task
+    earlier task keeps its own (at beta > 0; at beta = 0, the ablation, none is held); unchanged for task 0. ``source`` (None: ``task_id - 1``): the earlier task
     whose recorded network stands in for the previous task's (clipped into ``[0, task_id - 1]``)."""
     kernel, bias = theta["head"]["kernel"], theta["head"]["bias"]
     features = last_hidden(theta, embeddings)

@@ -63,7 +63,8 @@ def study_identity(record: dict) -> dict:
         config = json.loads(json.dumps(dataclasses.asdict(config_from_study(record))))
     except (TypeError, ValueError, KeyError):  # not a config this version can build: compare as written
         config = record["config"]
-    if record.get("method") not in HN_METHODS:
+    # The config's own method: the record's may be a CLI alias (hnppo-fc-beta0 is hnppo-fc at beta 0).
+    if config.get("method", record.get("method")) not in HN_METHODS:
         config = {k: v for k, v in config.items() if k != "hnppo"}
     return {**record, "config": config}
 

@@ -370,11 +370,11 @@ def test_study_identity_ignores_sections_a_method_never_reads(tmp_path, capsys):
         else:
             with pytest.raises(SystemExit):
                 run_cl._check_out(out, changed, True, parser)
-            assert "holds a different study (differs in config)" in capsys.readouterr().err
+            assert "holds a different study (differs in config.hnppo)" in capsys.readouterr().err
     old, parser = record("ppo")
     with pytest.raises(SystemExit):
         run_cl._check_out(tmp_path / "ppo", record("ppo", "--lr", "0.000777")[0], True, parser)
-    assert "differs in config" in capsys.readouterr().err
+    assert "differs in config.ppo)" in capsys.readouterr().err
 
 
 def test_report_renders_tables_from_results(runs, tmp_path):
@@ -587,6 +587,16 @@ def test_a_presets_hn_schedule_reaches_the_hn_methods_only(monkeypatch, capsys):
                    "--carry-budget", "--updates-per-task", "144,144,240,192,168,168")
     assert _config("--method", "hnppo") == _config("--method", "hnppo", "--no-schedule", *study_flags)
     assert _config("--method", "ppo").updates_per_task == (144,) * 6
+    assert fields(_config("--method", "hnppo", "--preset", "sched", "--end-task-at", "off"))[4:] == (None, False)
+    assert fields(_config("--method", "hnppo", "--preset", "sched", "--no-carry-budget"))[4:] == (0.9, False)
+    # hnppo-fc-beta0's identity compares its HN-PPO section too (its config's method is hnppo-fc)
+    ident = lambda *a: study_lib.study_identity(run_cl.config_record(
+        _config("--method", "hnppo-fc-beta0", *a), run_cl.build_parser().parse_args(
+            ["--method", "hnppo-fc-beta0", "--out", "x", *a])))
+    assert ident() != ident("--lr", "0.002") and ident() == ident()
+    with pytest.raises(SystemExit):
+        _config("--method", "hnppo", "--end-task-at", "soon")
+    assert "a success rate or 'off'" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a restart start without a restart, given by hand
         _config("--method", "hnppo", "--preset", "sched", "--no-schedule", "--restart-start", "previous")
     assert "set restart_every too" in capsys.readouterr().err
