@@ -76,8 +76,7 @@ def _fired_restarts_start(config, progress: dict, upto: int) -> list:
         for chunks in progress["restarts"][pos]:
             for c in chunks:
                 attempt = restart_attempt(config, c) if config.restart_every else None
-                start, slot = ((config.restart_task_start, None) if attempt is None
-                               else restart_plan(config, pos, attempt))
+                start, slot = restart_plan(config, pos, attempt or 0)  # attempt 0: the restart start, no source
                 out.append((pos, c, attempt, start, max(pos - 1, 0) if slot is None else slot))
     return out
 
@@ -109,9 +108,7 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
                           f"or their first ones, not {record['tasks']}")
     old = config_from_study(src)
     # The budgets are schedule too: the replay checks those of the shared tasks, the rest are the branch's.
-    from hnppo_jax.train import HN_METHODS
-
-    skip = {"updates_per_task"} | (set() if config.method in HN_METHODS else {"hnppo"})  # as study_identity
+    skip = {"updates_per_task"} | (set() if config.is_hn else {"hnppo"})  # as study_identity
     a, b = ({k: v for k, v in json.loads(json.dumps(dataclasses.asdict(c.without_schedule()))).items()
              if k not in skip} for c in (old, config))
     if a != b:
