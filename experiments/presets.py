@@ -16,6 +16,7 @@ class HNSchedule:
 
     updates_per_task: tuple[int, ...]
     restart_every: int = 0
+    restart_check: str = "last"
     restart_start: str | None = None
     restart_source: str = "previous"
     end_task_at: float | None = None

@@ -103,7 +103,7 @@ def parse_updates(text: str) -> tuple[int, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hnppo_jax.train import RESTART_SOURCES  # build_config imports hnppo_jax.train anyway
+    from hnppo_jax.train import RESTART_CHECKS, RESTART_SOURCES  # build_config imports hnppo_jax.train anyway
 
     p = argparse.ArgumentParser(prog="python -m experiments.run_cl", description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHOD_CHOICES)}")
@@ -127,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "default; TrainConfig.restart_every)")
     g.add_argument("--restart-below", type=float, default=None,
                    help="stall restart: the training success below which a seed restarts (default 0.01)")
+    g.add_argument("--restart-check", choices=RESTART_CHECKS, default=None,
+                   help="stall restart: the training success it reads, the window's last chunk (last, the "
+                        "default) or its best (window-best: restart only where every chunk of the window is "
+                        "below --restart-below; TrainConfig.restart_check)")
     g.add_argument("--restart-start", choices=TASK_STARTS,
                    default=None, help="HN-PPO: the task start a stall restart begins with (default: --task-start's; "
                                       "TrainConfig.restart_start)")
@@ -269,6 +273,8 @@ def build_config(args, parser):
                                                                                         sched.restart_start)
     restart_source = pick(args.restart_source, "previous" if sched is None or not restart_every
                           else sched.restart_source)
+    restart_check = pick(args.restart_check, "last" if sched is None or not restart_every
+                         else sched.restart_check)
     end_task_at = args.end_task_at if sched is None else pick(args.end_task_at, sched.end_task_at)
     if end_task_at == "off":  # the preset schedule's early end (and its carry) dropped
         end_task_at = None
@@ -343,7 +349,7 @@ def build_config(args, parser):
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
             eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
             restart_every=restart_every, restart_below=pick(args.restart_below, 0.01),
-            restart_start=restart_start, restart_source=restart_source,
+            restart_check=restart_check, restart_start=restart_start, restart_source=restart_source,
             end_task_at=end_task_at, carry_budget=carry_budget)
     except ValueError as exc:
         parser.error(str(exc))

@@ -48,7 +48,7 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
             if ends_task(config, c + 1, budget, last):
                 run = c + 1
                 break
-            for i, stalled in enumerate(stalled_seeds(config, c + 1, budget, last)):
+            for i, stalled in enumerate(stalled_seeds(config, c + 1, budget, [s[:c + 1] for s in success])):
                 if stalled:
                     restarts[i].append(c + 1)
         else:

@@ -645,7 +645,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                     f"the task ends, {n_chunks - c - 1} chunks unspent"
                     + (" (passed to the next task)" if config.carry_budget and pos + 1 < len(tasks) else ""))
                 break
-            stalled = np.asarray(train.stalled_seeds(config, c + 1, n_chunks, last))
+            stalled = np.asarray(train.stalled_seeds(config, c + 1, n_chunks, curve["train_success"]))
             if stalled.any():
                 attempt = train.restart_attempt(config, c + 1)
                 start, source = train.restart_plan(config, pos, attempt) if config.is_hn else (None, None)
@@ -656,7 +656,8 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 good = select_seeds(chosen, (again.agent, again.reward_norm), good)
                 for s in np.flatnonzero(stalled):
                     restarts[s].append(c + 1)
-                log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} in "
+                log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} "
+                    + ("" if config.restart_check == "last" else "in every chunk of the window ") + "in "
                     f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
                     f"(stall restart {attempt}" + ("" if start is None else f", start {start}")
                     + (")" if source is None else f", from task {tasks[source]}'s network)"))

@@ -52,8 +52,9 @@ FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
 
 # TrainConfig fields that only schedule chunks on the host (which task, when to restart or end it).
 RESTART_SOURCES = ("previous", "earlier", "reset-then-earlier")
-SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_start", "restart_source", "end_task_at",
-                   "carry_budget")
+RESTART_CHECKS = ("last", "window-best")
+SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_check", "restart_start", "restart_source",
+                   "end_task_at", "carry_budget")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +112,12 @@ class TrainConfig:
     earlier study), and its task gets the largest budget. So the reset goes first and the earlier networks,
     kept, follow in turn. (K counts restart windows, as the restart's keys do: a seed that first stalls in
     window 2 begins with the earlier network, not the reset.)
+    ``restart_check``: what the stall check reads. ``last`` (the default): the training success of the
+    window's last chunk. ``window-best``: the best chunk of the window (the ``restart_every`` chunks since
+    the last check; a seed restarts only where every one of them is below ``restart_below``). Why: a seed
+    that has begun to find a door does not succeed in every chunk. In docs/runs/hnppo-fc-sched-0-5-3s seed
+    31415's reset attempt on task 4 reached 0.021 and 0.040 in chunks 10-11, then 0.001 in chunk 12, the
+    one chunk ``last`` reads, and was restarted into four pull-door networks that never found the door.
 
     ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
     extension. A task ends after the first chunk in which every seed's training success is at least
@@ -141,6 +148,7 @@ class TrainConfig:
     noise_correlation: float = 0.0
     restart_every: int = 0
     restart_below: float = 0.01
+    restart_check: str = "last"
     restart_start: str | None = None
     restart_source: str = "previous"
     end_task_at: float | None = None
@@ -178,6 +186,10 @@ class TrainConfig:
         if isinstance(self.restart_below, bool) or not (
                 isinstance(self.restart_below, (int, float)) and 0.0 <= self.restart_below <= 1.0):
             raise ValueError(f"restart_below must be a training success rate in [0, 1], got {self.restart_below!r}")
+        if self.restart_check not in RESTART_CHECKS:
+            raise ValueError(f"restart_check must be one of {RESTART_CHECKS}, got {self.restart_check!r}")
+        if self.restart_check != "last" and not self.restart_every:
+            raise ValueError("restart_check is what the stall restart reads: set restart_every too")
         if self.end_task_at is not None and (isinstance(self.end_task_at, bool) or not (
                 isinstance(self.end_task_at, (int, float)) and 0.0 < self.end_task_at <= 1.0)):
             raise ValueError(f"end_task_at must be a training success rate in (0, 1] or None (off), "
@@ -349,9 +361,17 @@ def ends_task(config: TrainConfig, chunk: int, n_chunks: int, train_success) -> 
 
 
 def stalled_seeds(config: TrainConfig, chunk: int, n_chunks: int, train_success) -> list[bool]:
-    """Per seed, whether a stall restart (``TrainConfig.restart_every``) begins it again after this chunk."""
+    """Per seed, whether a stall restart (``TrainConfig.restart_every``) begins it again after this chunk.
+    ``train_success[s]`` is seed s's training success per chunk of this task so far (chunks 1..``chunk``);
+    ``TrainConfig.restart_check`` says which of the window's chunks the check reads."""
     due = bool(config.restart_every) and chunk % config.restart_every == 0 and chunk < n_chunks
-    return [due and s < config.restart_below for s in train_success]
+    if not due:
+        return [False] * len(train_success)
+    for s in train_success:
+        if len(s) < chunk:
+            raise ValueError(f"stalled_seeds needs every chunk of the task up to chunk {chunk}, got {len(s)}")
+    window = chunk - 1 if config.restart_check == "last" else chunk - config.restart_every
+    return [max(s[window:chunk]) < config.restart_below for s in train_success]
 
 
 def restart_attempt(config: TrainConfig, chunk: int) -> int:

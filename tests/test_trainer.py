@@ -303,6 +303,8 @@ BAD = [
     (["--noise-correlation", "nan"], "noise_correlation must be in [0, 1)"),
     (["--restart-every", "-1"], "restart_every must be an int >= 0"),
     (["--restart-below", "1.5"], "restart_below must be a training success rate in [0, 1]"),
+    (["--restart-check", "window-best"], "set restart_every too"),
+    (["--restart-check", "best"], "invalid choice"),
     (["--updates-per-task", "2,2"], "expected one value or 6"),
     (["--updates-per-task", "2,2,x,2,2,2"], "expected an int or 6 comma-separated ints"),
     (["--restart-start", "previous"], "set restart_every too"),
@@ -1311,6 +1313,39 @@ def test_select_seeds_takes_each_seeds_slice_from_the_chosen_tree():
     np.testing.assert_array_equal(got["w"], [[0, 1], [-2, -3], [4, 5]])
     np.testing.assert_array_equal(got["k"], [1, 8, 3])
     assert got["n"] is None
+
+
+def test_restart_check_window_best_reads_every_chunk_of_the_window():
+    """restart_check='window-best': a seed restarts only where every chunk of the window is below
+    restart_below; 'last' reads the window's last chunk alone. Both check only at the window's end, and the
+    branch's replay of a recorded curve decides as the study loop does."""
+    from hnppo_jax import branch
+    from hnppo_jax.train import TrainConfig, stalled_seeds
+
+    last, best = (TrainConfig(method="hnppo", restart_every=3, restart_check=k) for k in ("last", "window-best"))
+    # seed 0 found something mid-window then dropped (the hnppo-fc-sched seed 31415 case); seed 1 never did;
+    # seed 2 stalled in window 1 and found it early in window 2 only
+    curves = [[0.0, 0.0, 0.0, 0.02, 0.04, 0.001], [0.0] * 6, [0.0, 0.0, 0.0, 0.3, 0.0, 0.0]]
+    upto = lambda c: [s[:c] for s in curves]
+    assert stalled_seeds(last, 3, 9, upto(3)) == stalled_seeds(best, 3, 9, upto(3)) == [True, True, True]
+    assert stalled_seeds(last, 6, 9, upto(6)) == [True, True, True]
+    assert stalled_seeds(best, 6, 9, upto(6)) == [False, True, False]
+    assert stalled_seeds(best, 5, 9, upto(5)) == [False] * 3  # not a window's end
+    assert stalled_seeds(best, 6, 6, upto(6)) == [False] * 3  # the task's last chunk restarts nothing
+    with pytest.raises(ValueError, match="needs every chunk of the task"):
+        stalled_seeds(best, 6, 9, [s[-1:] for s in curves])
+    # the replay over a 7-chunk task (checks after chunks 3 and 6)
+    curves = [c + [0.0] for c in curves]
+    seven = lambda c: dataclasses.replace(c, updates_per_task=(7 * c.eval_every,) * 6)
+    progress = {"curves": [{"train_success": curves}], "restarts": [[[3, 6], [3, 6], [3, 6]]],
+                "task_chunks": [{"budget": 7, "run": 7, "ended_early": False}]}
+    assert branch.replay_schedule(seven(last), [0], progress, 0)[1] == [[[3, 6], [3, 6], [3, 6]]]
+    with pytest.raises(branch.BranchError, match="restarted after chunks"):
+        branch.replay_schedule(seven(best), [0], progress, 0)
+    progress["restarts"] = [[[3], [3, 6], [3]]]
+    assert branch.replay_schedule(seven(best), [0], progress, 0)[1] == [[[3], [3, 6], [3]]]
+    with pytest.raises(ValueError, match="restart_check must be one of"):
+        TrainConfig(method="hnppo", restart_every=3, restart_check="best")
 
 
 def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
