@@ -103,8 +103,11 @@ PAPER = Preset(
 # (A 0.870, docs/runs/hnppo-combined-0-5-3s), but the seed that missed the first lever-pull door missed it
 # from its task-1 network in every key draw and found it from its task-0 network (docs/runs/probe-attempts);
 # a restart from the earlier networks opened the lever-pull pair in every seed (A 0.981 over tasks 0-3,
-# docs/runs/hnppo-earlier-0-3-3s); this schedule, both in one, gave every task >= 0.94 in every seed
-# after training (docs/runs/hnppo-alternate-0-5-3s). `--update-rule paper` restores the paper's step; on
+# docs/runs/hnppo-earlier-0-3-3s); this schedule, both in one, gave every task >= 0.91 in every seed
+# after training (docs/runs/hnppo-alternate-0-5-3s), but in hnppo-fc one seed missed the push pair: the stall
+# check read only the window's last chunk (0.001) after 0.021 and 0.040, and cut off the attempt that was finding
+# it. Reading the window's best chunk (restart_check "window-best") changes no decision of the hnppo study and
+# opened every door in every seed for hnppo-fc (docs/runs/hnppo-fc-window-0-5-3s). `--update-rule paper` restores the paper's step; on
 # this preset pass `--lr 2e-6 --adam-flavor optax --hnet-init torch --no-schedule --critic-start previous`
 # with it for the first cpu settings.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6,
@@ -113,8 +116,8 @@ CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6
              hnppo_critic_lr=1e-3, hnppo_hnet_init="bias", hnppo_update_rule="output",
              hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS, hnppo_critic_start="reset",
              hn_schedule=HNSchedule(updates_per_task=(144, 144, 240, 192, 168, 168), restart_every=6,
-                                    restart_start="previous-output-reset", restart_source="reset-then-earlier",
-                                    end_task_at=0.9, carry_budget=True),
+                                    restart_check="window-best", restart_start="previous-output-reset",
+                                    restart_source="reset-then-earlier", end_task_at=0.9, carry_budget=True),
              doc="HN-PPO with the output update rule, the bias init and the previous-task start (PPO's Adam, lr "
                  "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3), its task "
                  "schedule (early end at 0.9, budget carried, stall restarts: reset, then earlier networks) "

@@ -583,11 +583,17 @@ def test_a_presets_hn_schedule_reaches_the_hn_methods_only(monkeypatch, capsys):
     assert fields(off) == ((2, 2, 4, 2, 2, 2), 0, None, "previous", 0.9, True)
     none = _config("--method", "hnppo", "--preset", "sched", "--no-schedule")
     assert fields(none) == ((2,) * 6, 0, None, "previous", None, False) and none.hnppo.critic_start == "reset"
-    # The cpu preset's schedule is the six-task study's flags (docs/runs/hnppo-alternate-0-5-3s): one config.
+    # The cpu preset's schedule is the six-task studies' flags (docs/runs/hnppo-alternate-0-5-3s with
+    # --restart-check window-best, which its curves replay to the same decisions below; hnppo-fc-window-0-5-3s).
     study_flags = ("--critic-start", "reset", "--task-start", "previous", "--restart-every", "6", "--restart-start",
                    "previous-output-reset", "--restart-source", "reset-then-earlier", "--end-task-at", "0.9",
                    "--carry-budget", "--updates-per-task", "144,144,240,192,168,168")
-    assert _config("--method", "hnppo") == _config("--method", "hnppo", "--no-schedule", *study_flags)
+    assert _config("--method", "hnppo") == _config("--method", "hnppo", "--no-schedule", *study_flags,
+                                                    "--restart-check", "window-best")
+    assert _config("--method", "hnppo").restart_check == "window-best"
+    assert _config("--method", "hnppo", "--restart-check", "last").restart_check == "last"
+    assert _config("--method", "hnppo", "--restart-every", "0").restart_check == "last"
+    assert _config("--method", "ppo-finetune").restart_check == "last"
     assert _config("--method", "ppo").updates_per_task == (144,) * 6
     assert fields(_config("--method", "hnppo", "--preset", "sched", "--end-task-at", "off"))[4:] == (None, False)
     assert fields(_config("--method", "hnppo", "--preset", "sched", "--no-carry-budget"))[4:] == (0.9, False)
