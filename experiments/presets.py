@@ -107,9 +107,9 @@ PAPER = Preset(
 # after training (docs/runs/hnppo-alternate-0-5-3s), but in hnppo-fc one seed missed the push pair: the stall
 # check read only the window's last chunk (0.001) after 0.021 and 0.040, and cut off the attempt that was finding
 # it. Reading the window's best chunk (restart_check "window-best") changes no decision of the hnppo study and
-# opened every door in every seed for hnppo-fc (docs/runs/hnppo-fc-window-0-5-3s). `--update-rule paper` restores the paper's step; on
-# this preset pass `--lr 2e-6 --adam-flavor optax --hnet-init torch --no-schedule --critic-start previous`
-# with it for the first cpu settings.
+# opened every door in every seed for hnppo-fc (docs/runs/hnppo-fc-window-0-5-3s). `--update-rule paper`
+# restores the paper's step; on this preset pass `--lr 2e-6 --adam-flavor optax --hnet-init torch
+# --no-schedule --critic-start previous` with it for the first cpu settings.
 CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6,
              epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
              hnppo_adam_flavor="torch", hnppo_lr=1e-3, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,

@@ -384,7 +384,9 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
                 oc, nc = old["config"], new["config"]  # name the config's own fields that differ
                 diff = [d for d in diff if d != "config"] + sorted(
                     f"config.{k}" for k in set(oc) | set(nc) if oc.get(k) != nc.get(k))
-            hint = ("; a study run before the cpu preset's HN schedule repeats with --no-schedule --critic-start "
+            hint = ("; a study run before the cpu preset's window-best stall check repeats with --restart-check last"
+                    if diff == ["config.restart_check"] else
+                    "; a study run before the cpu preset's HN schedule repeats with --no-schedule --critic-start "
                     "previous" if any(d.startswith(("config.restart", "config.end_task", "config.carry",
                                                     "config.updates", "config.hnppo")) for d in diff) else "")
             parser.error(f"--out {out} holds a different study (differs in {', '.join(diff)}); "

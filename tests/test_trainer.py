@@ -377,6 +377,16 @@ def test_study_identity_ignores_sections_a_method_never_reads(tmp_path, capsys):
     with pytest.raises(SystemExit):
         run_cl._check_out(tmp_path / "ppo", record("ppo", "--lr", "0.000777")[0], True, parser)
     assert "differs in config.ppo)" in capsys.readouterr().err
+    # a study from before the window-best check is named, with the flag that repeats it
+    sched = ("--restart-every", "1")
+    old, parser = record("hnppo", *sched, "--restart-check", "last")
+    out = tmp_path / "check"
+    out.mkdir()
+    (out / "study.json").write_text(json.dumps(old))
+    with pytest.raises(SystemExit):
+        run_cl._check_out(out, record("hnppo", *sched, "--restart-check", "window-best")[0], True, parser)
+    assert "differs in config.restart_check); choose another --out; a study run before the cpu preset's " \
+           "window-best stall check repeats with --restart-check last" in capsys.readouterr().err
 
 
 def test_report_renders_tables_from_results(runs, tmp_path):
@@ -1352,6 +1362,26 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
     assert branch.replay_schedule(seven(best), [0], progress, 0)[1] == [[[3], [3, 6], [3]]]
     with pytest.raises(ValueError, match="restart_check must be one of"):
         TrainConfig(method="hnppo", restart_every=3, restart_check="best")
+
+
+@pytest.mark.parametrize("method, folder", [("hnppo", "hnppo-alternate-0-5-3s"), ("hnppo-fc", "hnppo-fc-window-0-5-3s")])
+def test_the_cpu_presets_schedule_decides_as_the_committed_studies_did(method, folder):
+    """The README's cpu-preset studies are what the preset's command gives (on the machine that ran them):
+    its schedule, replayed on each committed study's training curves, ends every task and restarts every
+    seed after the recorded chunks, each restart begun with the recorded start and network."""
+    from pathlib import Path
+
+    from hnppo_jax import branch
+
+    run = Path(__file__).resolve().parent.parent / "docs" / "runs" / folder
+    recorded = json.loads((run / "results.json").read_text())
+    config = _config("--method", method)
+    chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
+    assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
+    study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
+    last = len(recorded["tasks"]) - 1
+    assert branch._fired_restarts_start(config, recorded, last) == branch._fired_restarts_start(study_config, recorded, last)
+    assert study_lib.study_identity(json.loads((run / "study.json").read_text()))["config"]["method"] == method
 
 
 def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
