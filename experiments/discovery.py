@@ -1,7 +1,7 @@
 """When does a seed find a door? Discovery times and the per-window hazard, from run folders' curves.
 
     python -m experiments.discovery docs/runs/hnppo-0-5-3s docs/runs/hnppo-gated01-0-5-3s ... [--tasks 2-5]
-        [--level 0.5] [--window 6] [--out FILE]
+        [--level 0.5] [--window 6] [--check-at F [--check-below P]] [--out FILE]
 
 An *attempt* is one seed's training on one task from one start: the whole task, or, in a study with stall
 restarts (``results.json["restarts"]``), the chunks between two restarts. An attempt is *found* at the first
@@ -11,6 +11,13 @@ hazard of a window of ``--window`` chunks is the fraction of the attempts not fo
 enough to reach it, that are found inside it. Why: the stall restart (``TrainConfig.restart_every``) pays
 only if an attempt that has not found the door by mid-task finds it less often afterwards than a new
 attempt does in its first chunks.
+
+``--check-at F`` asks what an earlier stall check would have done: a ``window-best`` check after chunk F of
+each attempt (restart where every chunk 1..F of its training success is below ``--check-below``, default
+0.01), counted over the attempts that outlast F and did not transfer: how many that went on to find the
+door it would have cut off, and how many that never did it would have restarted (and the chunks that
+saves). Why: the cpu preset's first check comes after chunk 6, and a push door whose first attempt stalls
+spends those 6 chunks before the reset.
 """
 
 from __future__ import annotations
@@ -34,11 +41,12 @@ def attempts(results: dict, tasks: tuple[int, ...], level: float = 0.5) -> list[
             continue
         for s, seed in enumerate(results["seeds"]):
             success = curve["success"][s]
+            train = (curve.get("train_success") or [[None] * len(success) for _ in results["seeds"]])[s]
             cuts = [0] + list(restarts[pos][s]) + [len(success)]
             for a, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
                 hits = [i + 1 for i, v in enumerate(success[lo:hi]) if v >= level]
                 out.append({"seed": seed, "task": curve["task"], "attempt": a, "chunks": hi - lo,
-                            "found": hits[0] if hits else None})
+                            "found": hits[0] if hits else None, "train_success": list(train[lo:hi])})
     return out
 
 
@@ -58,18 +66,41 @@ def hazard(items: list[dict], window: int) -> list[dict]:
     return rows
 
 
+def early_check(items: list[dict], at: int, below: float) -> dict:
+    """What a ``window-best`` stall check after chunk ``at`` of every attempt would have decided, over the
+    attempts longer than ``at`` chunks that did not transfer: ``found_after`` of them found the door after
+    chunk ``at`` and ``cut`` of those the check would have restarted; ``never`` never found it and the check
+    would have restarted ``restarted`` of them, ``saved_chunks`` earlier than they ran."""
+    trials = [a for a in items if a["found"] != 1 and a["chunks"] > at and (a["found"] is None or a["found"] > at)]
+    if any(None in a["train_success"][:at] for a in trials):
+        raise ValueError("early_check needs the training success of every chunk (results.json curves' train_success)")
+    stalled = lambda a: max(a["train_success"][:at]) < below
+    found = [a for a in trials if a["found"] is not None]
+    never = [a for a in trials if a["found"] is None]
+    return {"at": at, "below": below, "found_after": len(found), "cut": sum(map(stalled, found)),
+            "never": len(never), "restarted": sum(map(stalled, never)),
+            "saved_chunks": sum(a["chunks"] - at for a in never if stalled(a))}
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="python -m experiments.discovery", description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", type=Path)
     p.add_argument("--tasks", type=parse_tasks, default=(2, 3, 4, 5), help="task ids, '2-5' or '2,3' (default 2-5)")
     p.add_argument("--level", type=float, default=0.5, help="the held-out success that counts as found")
     p.add_argument("--window", type=int, default=6, help="chunks per hazard window")
+    p.add_argument("--check-at", type=int, default=None,
+                   help="also count what a window-best stall check after chunk F of each attempt would decide")
+    p.add_argument("--check-below", type=float, default=0.01, help="that check's training success threshold")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = p.parse_args(argv)
     if not 0.0 < args.level <= 1.0:
         p.error(f"--level must be in (0, 1], got {args.level}")
     if args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
+    if args.check_at is not None and args.check_at < 1:
+        p.error(f"--check-at must be a chunk >= 1, got {args.check_at}")
+    if not 0.0 <= args.check_below <= 1.0:
+        p.error(f"--check-below must be in [0, 1], got {args.check_below}")
     items = []
     for folder in args.runs:
         r = load_run(folder)
@@ -85,6 +116,15 @@ def main(argv=None) -> dict:
         print(f"| {row['chunks']} | {row['at_risk']} | {row['found']} | {row['hazard']:.2f} |")
     summary = {"tasks": list(args.tasks), "level": args.level, "window": args.window, "attempts": items,
                "transfers": transfers, "found_later": found, "hazard": rows}
+    if args.check_at is not None:
+        try:
+            check = early_check(items, args.check_at, args.check_below)
+        except ValueError as exc:
+            p.error(str(exc))
+        print(f"a window-best check after chunk {check['at']} (below {check['below']}): of {check['found_after']} "
+              f"attempts that found the door later it cuts {check['cut']}; of {check['never']} that never found it "
+              f"it restarts {check['restarted']}, {check['saved_chunks']} chunks earlier in all")
+        summary["early_check"] = check
     if args.out is not None:
         args.out.write_text(json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k != "attempts"}))

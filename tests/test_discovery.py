@@ -7,11 +7,12 @@ import pytest
 from experiments import discovery
 
 
-def _results(success, restarts=None, task=2):
+def _results(success, restarts=None, task=2, train=None):
     """One task, one curve per seed."""
+    curve = {"task": task, "success": success, **({} if train is None else {"train_success": train})}
     return {"method": "hnppo", "tasks": [task], "seeds": list(range(len(success))), "wall_time_s": 1.0,
             "env_steps": 1, "accuracy_matrix": [[[0.0]] for _ in success],
-            "curves": [{"task": task, "success": success}], **({} if restarts is None else {"restarts": [restarts]})}
+            "curves": [curve], **({} if restarts is None else {"restarts": [restarts]})}
 
 
 def test_attempts_split_at_restarts_and_found_counts_from_each_attempts_start():
@@ -42,4 +43,29 @@ def test_cli_on_run_folders(tmp_path, capsys):
     for bad, message in ((["--level", "0"], "--level"), (["--window", "0"], "--window")):
         with pytest.raises(SystemExit):
             discovery.main([str(run), *bad])
+        assert message in capsys.readouterr().err
+
+
+def test_early_check_counts_the_finds_it_would_cut_and_the_stalls_it_would_restart(tmp_path, capsys):
+    """--check-at F: over attempts longer than F that did not transfer and were not found by F, a window-best
+    check after chunk F cuts a later find whose training success stayed below the threshold, and restarts a
+    never-found attempt below it, saving its chunks after F."""
+    success = [[0, 0, 0, 0, 0.6, 1.0], [0, 0, 0, 0, 0.7, 1.0], [0] * 6, [0] * 6, [1.0] * 6, [0, 0.6, 1, 1, 1, 1]]
+    train = [[0, 0.002, 0.003, 0.02, 0.5, 0.9], [0, 0.05, 0.0, 0.1, 0.6, 0.9], [0] * 6, [0, 0, 0.02, 0, 0, 0],
+             [0.9] * 6, [0, 0.5, 0.9, 0.9, 0.9, 0.9]]
+    items = discovery.attempts(_results(success, train=train), (2,))
+    assert items[0]["train_success"] == train[0]
+    got = discovery.early_check(items, at=3, below=0.01)
+    # seed 4 transfers and seed 5 is found by chunk 3: neither counts
+    assert got == {"at": 3, "below": 0.01, "found_after": 2, "cut": 1, "never": 2, "restarted": 1, "saved_chunks": 3}
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(_results(success, train=train)))
+    assert discovery.main([str(run), "--check-at", "3"])["early_check"] == got
+    assert "of 2 attempts that found the door later it cuts 1" in capsys.readouterr().out
+    (run / "results.json").write_text(json.dumps(_results(success)))  # no training success recorded
+    for bad, message in (([], "needs the training success"), (["--check-at", "0"], "--check-at"),
+                         (["--check-at", "3", "--check-below", "2"], "--check-below")):
+        with pytest.raises(SystemExit):
+            discovery.main([str(run), *(bad if bad else ["--check-at", "3"])])
         assert message in capsys.readouterr().err
