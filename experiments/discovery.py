@@ -41,7 +41,7 @@ def attempts(results: dict, tasks: tuple[int, ...], level: float = 0.5) -> list[
             continue
         for s, seed in enumerate(results["seeds"]):
             success = curve["success"][s]
-            train = (curve.get("train_success") or [[None] * len(success) for _ in results["seeds"]])[s]
+            train = curve["train_success"][s] if "train_success" in curve else [None] * len(success)
             cuts = [0] + list(restarts[pos][s]) + [len(success)]
             for a, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
                 hits = [i + 1 for i, v in enumerate(success[lo:hi]) if v >= level]
