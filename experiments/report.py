@@ -1,10 +1,13 @@
 """Render the paper's tables (and a learning-curve plot) from run folders' results.json files alone.
 
     python -m experiments.report runs/A runs/B ... [--out docs/RESULTS.md] [--plot docs/curves.png]
+                                                  [--title TEXT] [--notes FILE.md]
 
 Tables: the runs (method, tasks, seeds, preset, env steps, wall time); after-training success per task and
 method (R[i][i], mean over seeds); A / FT / BWT+ / REM as mean +- SEM over seeds, next to the paper's
-numbers (SPEC section 5, mean over 3 seeds).
+numbers (SPEC section 5, mean over 3 seeds); the new-agent-per-task methods under both readings of R; the
+paper's findings checked; where our six-task runs and the paper's table part; the R matrices.
+``--notes`` appends a hand-written markdown file (the why behind the numbers) after the generated tables.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from hnppo_jax.metrics import aggregate_metrics, cl_metrics
+from hnppo_jax.metrics import aggregate_metrics, cl_metrics, own_agent_matrix
 
 # The seed paper's Table (SPEC section 5): mean over 3 seeds; None where the paper gives no number.
 PAPER = {
@@ -30,6 +33,8 @@ PAPER = {
     "hnppo-fc-beta0": {"accuracy": 0.24, "forward_transfer": 0.03, "bwt_plus": 0.00, "remembering": 0.24},
 }
 METRIC_KEYS = ("accuracy", "forward_transfer", "bwt_plus", "remembering")
+# A new agent per task (hnppo_jax.train.FRESH_PER_TASK): R has two readings for these (own_agent_matrix).
+FRESH_PER_TASK = ("ppo", "hnppo-fresh")
 METRIC_NAMES = {"accuracy": "A", "forward_transfer": "FT", "bwt_plus": "BWT+", "remembering": "REM"}
 
 
@@ -47,6 +52,13 @@ def load_run(folder: Path) -> dict:
     r["label"] = run_label(r)
     # Recompute the metrics from the matrices, so the tables never trust a stale summary.
     r["metrics"] = aggregate_metrics([cl_metrics(m) for m in r["accuracy_matrix"]])
+    # The new-agent methods' other reading: each earlier task scored with its own agent (derived exactly
+    # from a "current" matrix; an "own" study recorded it directly).
+    if r["label"] in FRESH_PER_TASK:
+        own = r.get("per_task_eval", "current") == "own"
+        r["own_metrics"] = r["metrics"] if own else aggregate_metrics(
+            [cl_metrics(own_agent_matrix(m)) for m in r["accuracy_matrix"]])
+        r["current_metrics"] = None if own else r["metrics"]
     return r
 
 
@@ -153,15 +165,22 @@ def pace_table(runs: list[dict], level: float = 0.9) -> list[str]:
 
 
 # The paper's qualitative findings (SPEC section 5), each checked on every run of the methods it names.
-# (claim, label, metric, test on our mean, the paper's figure it rests on)
+# (claim, label, metric, test on our mean, the paper's figure it rests on, which reading of R: "metrics" as
+# recorded, "own_metrics" each earlier task scored with its own agent, "current_metrics" with the current one)
 FINDINGS = (
-    ("HN-PPO remembers: REM >= 0.99", "hnppo", "remembering", lambda v, ref: v >= 0.99, "REM 1.00"),
-    ("HN-PPO+fc remembers: REM >= 0.99", "hnppo-fc", "remembering", lambda v, ref: v >= 0.99, "REM 1.00"),
+    ("HN-PPO remembers: REM >= 0.99", "hnppo", "remembering", lambda v, ref: v >= 0.99, "REM 1.00", "metrics"),
+    ("HN-PPO+fc remembers: REM >= 0.99", "hnppo-fc", "remembering", lambda v, ref: v >= 0.99, "REM 1.00",
+     "metrics"),
     ("without the regularizer (beta = 0) HN-PPO+fc forgets: REM at least 0.1 below HN-PPO+fc's", "hnppo-fc-beta0",
-     "remembering", lambda v, ref: ref is not None and v <= ref - 0.1, "REM 0.24 against 1.00"),
-    ("fine-tuning forgets: REM < 0.99", "ppo-finetune", "remembering", lambda v, ref: v < 0.99, "REM 0.47"),
+     "remembering", lambda v, ref: ref is not None and v <= ref - 0.1, "REM 0.24 against 1.00", "metrics"),
+    ("fine-tuning forgets: REM < 0.99", "ppo-finetune", "remembering", lambda v, ref: v < 0.99, "REM 0.47",
+     "metrics"),
     ("a fresh hypernetwork per task transfers nothing: FT <= 0.05", "hnppo-fresh", "forward_transfer",
-     lambda v, ref: v <= 0.05, "FT 0.03"),
+     lambda v, ref: v <= 0.05, "FT 0.03", "metrics"),
+    ("a fresh hypernetwork per task cannot forget, each task scored with its own agent: REM >= 0.99",
+     "hnppo-fresh", "remembering", lambda v, ref: v >= 0.99, "(by construction)", "own_metrics"),
+    ("... but scored with the current agent (the paper's reading) it loses the earlier tasks: REM < 0.99",
+     "hnppo-fresh", "remembering", lambda v, ref: v < 0.99, "REM 0.32", "current_metrics"),
 )
 
 
@@ -171,13 +190,13 @@ def findings_table(runs: list[dict]) -> list[str]:
     six = [r for r in runs if len(r["tasks"]) == 6]
     lines = ["", "## The paper's findings, checked (runs of all six tasks)", "",
              "| claim | run | ours (mean +- SEM) | holds | paper |", "|---|---|---|---|---|"]
-    for claim, label, key, test, paper in FINDINGS:
-        mine = [r for r in six if r["label"] == label]
+    for claim, label, key, test, paper, reading in FINDINGS:
+        mine = [r for r in six if r["label"] == label and r.get(reading) is not None]
         if not mine:
             lines.append(f"| {claim} | not run | | | {paper} |")
             continue
         for r in mine:
-            mean, sem = r["metrics"]["mean"][key], r["metrics"]["sem"][key]
+            mean, sem = r[reading]["mean"][key], r[reading]["sem"][key]
             n = len(r["seeds"])
             where = f"`{r['folder']}` ({n} seed{'s' if n != 1 else ''})"
             ref = None
@@ -195,13 +214,94 @@ def findings_table(runs: list[dict]) -> list[str]:
     return lines
 
 
+def readings_table(runs: list[dict]) -> list[str]:
+    """The new-agent-per-task methods (a fresh agent at every task) under both readings of R: every task
+    scored with the current agent (the paper's, and the study's default), and each earlier task scored with
+    the agent trained on it (``own_agent_matrix``: such a method then cannot forget)."""
+    fresh = [r for r in runs if r.get("own_metrics") is not None and len(r["tasks"]) > 1]
+    if not fresh:
+        return []
+    lines = ["", "## New-agent-per-task methods under both readings of R (mean +- SEM over seeds)", "",
+             "R[i][j] for j < i is task j's success after training task i. A method with a new agent per task "
+             "has two readings of it: the current agent (trained on task i, the paper's reading) or the agent "
+             "trained on task j (derived exactly from R's diagonal: evaluation is deterministic).", "",
+             "| run | reading | " + " | ".join(METRIC_NAMES[k] for k in METRIC_KEYS) + " |",
+             "|---|---|" + "---|" * len(METRIC_KEYS)]
+    for r in fresh:
+        for name, reading in (("current agent", "current_metrics"), ("own agent", "own_metrics")):
+            m = r.get(reading)
+            if m is None:
+                continue
+            cells = [f"{m['mean'][k]:.3f} +- {m['sem'][k]:.3f}" for k in METRIC_KEYS]
+            lines.append(f"| {r['label']} `{r['folder']}` | {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _after_training(r: dict) -> tuple[float, float]:
+    """Mean +- SEM over seeds of the after-training success averaged over tasks (mean of R's diagonal)."""
+    import numpy as np
+
+    per_seed = [float(np.mean(np.diag(np.asarray(m, np.float64)))) for m in r["accuracy_matrix"]]
+    return float(np.mean(per_seed)), float(np.std(per_seed) / np.sqrt(len(per_seed)))
+
+
+def paper_gap_table(runs: list[dict], tolerance: float = 0.05) -> list[str]:
+    """Ours against the paper's table, per method (its six-task run with the most seeds) and figure: ours
+    "agrees" where the paper's mean lies within max(2 SEM, ``tolerance``) of ours, else it is "higher" or
+    "lower" than the paper's."""
+    best = {}
+    for r in runs:
+        if len(r["tasks"]) == 6 and r["label"] in PAPER:
+            if r["label"] not in best or len(r["seeds"]) > len(best[r["label"]]["seeds"]):
+                best[r["label"]] = r
+    if not best:
+        return []
+    lines = ["", f"## Ours against the paper's table (six-task runs; \"agrees\": the paper's mean within "
+             f"max(2 SEM, {tolerance}) of ours)", "",
+             "| method | run | figure | ours (mean +- SEM) | paper | ours - paper | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    for label, r in best.items():
+        paper = PAPER[label]
+        figures = [("after-training success, avg of 6", "after", _after_training(r))]
+        figures += [(METRIC_NAMES[k], k, (r["metrics"]["mean"][k], r["metrics"]["sem"][k])) for k in METRIC_KEYS]
+        for name, key, (mean, sem) in figures:
+            if key not in paper:
+                continue
+            ref = paper[key]
+            gap = mean - ref
+            verdict = "agrees" if abs(gap) <= max(2 * sem, tolerance) else ("higher" if gap > 0 else "lower")
+            lines.append(f"| {label} | `{r['folder']}` | {name} | {mean:.3f} +- {sem:.3f} | {_paper_figure(ref)} | "
+                         f"{gap:+.3f} | "
+                         f"{verdict} |")
+    return lines
+
+
+def _paper_figure(x: float) -> str:
+    """The paper's figure as it prints it: two decimals, or its own digits where it gives more (0.052)."""
+    return f"{x:.2f}" if round(x, 2) == x else f"{x}"
+
+
+def wall_time_line(runs: list[dict]) -> list[str]:
+    """The six-task studies' wall time, summed over one run per method (the most seeds)."""
+    best = {}
+    for r in runs:
+        if len(r["tasks"]) == 6 and (r["label"] not in best or len(r["seeds"]) > len(best[r["label"]]["seeds"])):
+            best[r["label"]] = r
+    if len(best) < 2:
+        return []
+    total = sum(r["wall_time_s"] for r in best.values())
+    parts = ", ".join(f"{label} {r['wall_time_s'] / 60:.1f}" for label, r in best.items())
+    return ["", f"The six-task studies above, one per method, took **{total / 60:.1f} min** of wall time in all "
+            f"({parts} min; each study's results.json `wall_time_s`)."]
+
+
 def _fmt(x, digits=2):
     return "" if x is None else f"{x:.{digits}f}"
 
 
-def render(runs: list[dict]) -> str:
-    lines = ["# Results", "", "Generated by `python -m experiments.report " + " ".join(r["folder"] for r in runs)
-             + "` from the runs' results.json files.", "", "## Runs", "",
+def render(runs: list[dict], title: str = "Results", notes: str | None = None, command: str | None = None) -> str:
+    command = command or "python -m experiments.report " + " ".join(r["folder"] for r in runs)
+    lines = [f"# {title}", "", f"Generated by `{command}` from the runs' results.json files.", "", "## Runs", "",
              "| run | method | tasks | seeds | preset | optimizer | env steps (per seed) | wall time |",
              "|---|---|---|---|---|---|---|---|"]
     for r in runs:
@@ -247,7 +347,10 @@ def render(runs: list[dict]) -> str:
             ref = f" ({_fmt(paper.get(k), 3 if k == 'bwt_plus' else 2)})" if k in paper else ""
             cells.append(f"{mean[k]:.3f} +- {sem[k]:.3f}{ref}")
         lines.append(f"| {r['label']} `{r['folder']}` | " + " | ".join(cells) + " |")
+    lines += readings_table(runs)
     lines += findings_table(runs)
+    lines += paper_gap_table(runs)
+    lines += wall_time_line(runs)
     multi = [r for r in runs if len(r["tasks"]) > 1]
     for r in multi:
         R = _seed_mean(r["accuracy_matrix"])
@@ -259,6 +362,8 @@ def render(runs: list[dict]) -> str:
             lines.append(f"| task {ti} | " + " | ".join(f"{v:.2f}" for v in R[i]) + " |")
     lines += ["", "The paper's numbers are over all six tasks with 12M-24M policy steps per task; a run over "
               "fewer tasks or a smaller budget is not the same experiment.", ""]
+    if notes is not None:
+        lines += [notes.rstrip(), ""]
     return "\n".join(lines)
 
 
@@ -327,13 +432,29 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=None, help="write the markdown here (default: print it)")
     p.add_argument("--plot", type=Path, default=None,
                    help="write a learning-curve PNG here (and the R matrices beside it, as <name>_R.png)")
+    p.add_argument("--title", default="Results", help="the page's heading (default: Results)")
+    p.add_argument("--notes", type=Path, default=None,
+                   help="a markdown file appended after the generated tables (hand-written reading of them)")
     args = p.parse_args(argv)
+    if args.out is not None and args.out.exists() and args.out.is_dir():
+        p.error(f"--out {args.out} is a directory; name the markdown file to write")
+    notes = None
+    if args.notes is not None:
+        if not args.notes.is_file():
+            p.error(f"--notes {args.notes} not found")
+        notes = args.notes.read_text()
     runs = []
     for folder in args.runs:
         r = load_run(folder)
         r["folder"] = str(folder)
         runs.append(r)
-    text = render(runs)
+    command = "python -m experiments.report " + " ".join(str(f) for f in args.runs)
+    for flag, value in (("--out", args.out), ("--plot", args.plot), ("--notes", args.notes)):
+        if value is not None:
+            command += f" {flag} {value}"
+    if args.title != "Results":
+        command += f" --title '{args.title}'"
+    text = render(runs, title=args.title, notes=notes, command=command)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)

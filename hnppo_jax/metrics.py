@@ -76,3 +76,18 @@ def aggregate_metrics(per_seed: Sequence[dict[str, float]]) -> dict:
         mean[k] = float(np.mean(values))
         sem[k] = float(np.std(values, ddof=0) / np.sqrt(n))
     return {"mean": mean, "sem": sem, "per_seed": [dict(d) for d in per_seed]}
+
+
+def own_agent_matrix(R) -> np.ndarray:
+    """The success matrix of a new-agent-per-task method (``ppo``, ``hnppo-fresh``) read as "each earlier
+    task scored with the agent trained on it", from the matrix read as "every task scored with the current
+    agent" (the paper's reading): ``R_own[i, j] = R[j, j]`` for j < i, ``R[i, j]`` otherwise.
+
+    Why it is derivable: evaluation is deterministic (fixed held-out worlds, the mean action), so the agent
+    trained on task j scores on task j later exactly what it scored when task j ended, its diagonal entry.
+    Under this reading such a method cannot forget (BWT 0, REM 1) by construction."""
+    R = _validate(R)
+    own = R.copy()
+    rows, cols = np.tril_indices(R.shape[0], k=-1)
+    own[rows, cols] = R[cols, cols]
+    return own

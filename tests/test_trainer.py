@@ -408,8 +408,81 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     assert (f"{h['update_rule']} rule, {h['hnet_init']} init: {h['adam_flavor']} Adam lr {h['lr']} {rule}, "
             f"clip {h['max_grad_norm']}, beta {h['beta']}") in text
     assert "## Steps to 0.9 per task" in text
+    # ppo (a new agent per task) under both readings of R; the generated-by line repeats the whole command
+    assert f"| ppo `{outs['ppo']}` | current agent |" in text and f"| ppo `{outs['ppo']}` | own agent |" in text
+    assert f"--out {md} --plot {png}`" in text.splitlines()[2]
     with pytest.raises(SystemExit, match="results.json not found"):
         report.main([str(tmp_path / "nothing")])
+    notes = tmp_path / "notes.md"
+    notes.write_text("## Why\n\nhand-written\n")
+    titled = report.main([str(outs["ppo"]), "--title", "The comparison", "--notes", str(notes)])
+    assert titled.startswith("# The comparison\n") and titled.rstrip().endswith("## Why\n\nhand-written")
+    for bad, message in ((["--notes", str(tmp_path / "none.md")], "not found"),
+                         (["--out", str(tmp_path)], "is a directory")):
+        with pytest.raises(SystemExit):
+            report.main([str(outs["ppo"]), *bad])
+
+
+def test_own_agent_reading_is_the_diagonal_kept(runs, tmp_path):
+    """hnppo-fresh with --per-task-eval own scores task 0 after task 1 with task 0's agent: exactly what that
+    agent scored when task 0 ended (deterministic evaluation), so the report's derived reading of a
+    "current" study (own_agent_matrix) is the matrix an "own" study records."""
+    from experiments import report
+    from hnppo_jax.metrics import own_agent_matrix
+
+    _, outs = runs
+    out = tmp_path / "own"
+    _run(out, "hnppo-fresh", "--per-task-eval", "own")
+    own, current = _load(out), _load(outs["hnppo-fresh"])
+    assert own["per_task_eval"] == "own"
+    for key in ("accuracy_matrix", "door_angle_matrix", "distance_matrix"):
+        o, c = np.asarray(own[key]), np.asarray(current[key])
+        assert np.array_equal(o[:, 1, 0], c[:, 0, 0]), key  # task 0's own agent, later
+        assert np.array_equal(o[:, 0], c[:, 0]) and np.array_equal(o[:, 1, 1], c[:, 1, 1]), key
+        assert not np.array_equal(c[:, 1, 0], c[:, 0, 0]) or key == "accuracy_matrix", key  # the readings differ
+    for o, c in zip(own["accuracy_matrix"], current["accuracy_matrix"]):
+        assert np.array_equal(own_agent_matrix(c), o)
+    loaded = report.load_run(out)
+    assert loaded["own_metrics"] is loaded["metrics"] and loaded["current_metrics"] is None
+    derived = report.load_run(outs["hnppo-fresh"])
+    assert derived["own_metrics"]["mean"] == loaded["metrics"]["mean"]
+    assert derived["current_metrics"] is derived["metrics"]
+    assert "own_metrics" not in report.load_run(outs["hnppo"])  # one agent through the sequence: one reading
+
+
+def test_own_agent_matrix_keeps_each_earlier_tasks_diagonal():
+    from hnppo_jax.metrics import cl_metrics, own_agent_matrix
+
+    R = np.array([[0.9, 0.1, 0.0], [0.2, 0.8, 0.3], [0.0, 0.4, 0.7]])
+    own = own_agent_matrix(R)
+    assert np.array_equal(own, [[0.9, 0.1, 0.0], [0.9, 0.8, 0.3], [0.9, 0.8, 0.7]])
+    assert cl_metrics(own)["remembering"] == 1.0 and cl_metrics(R)["remembering"] < 1.0
+    assert R[1, 0] == 0.2  # the input is not changed
+    with pytest.raises(ValueError, match="square"):
+        own_agent_matrix(np.zeros((2, 3)))
+
+
+def test_paper_gap_table_says_where_ours_and_the_paper_part():
+    from experiments import report
+
+    def run(label, folder, acc, sem, seeds=(1, 2, 3)):
+        metrics = {"accuracy": acc, "forward_transfer": 0.0, "bwt_plus": 0.0, "remembering": 1.0}
+        return {"label": label, "folder": folder, "tasks": list(range(6)), "seeds": list(seeds),
+                "accuracy_matrix": [np.eye(6).tolist()] * len(seeds), "wall_time_s": 600.0,
+                "metrics": {"mean": metrics, "sem": {k: sem if k == "accuracy" else 0.0 for k in metrics}}}
+
+    text = "\n".join(report.paper_gap_table([run("hnppo", "a", 0.84, 0.01), run("hnppo", "a1", 0.5, 0.0, seeds=(1,)),
+                                             run("hnppo-fc", "b", 0.93, 0.11), run("ppo-finetune", "c", 0.10, 0.01)]))
+    assert "| hnppo | `a` | A | 0.840 +- 0.010 | 0.81 | +0.030 | agrees |" in text  # within 0.05
+    assert "`a1`" not in text  # the method's run with the most seeds speaks for it
+    assert "| hnppo-fc | `b` | A | 0.930 +- 0.110 | 0.73 | +0.200 | agrees |" in text  # within 2 SEM
+    assert "| ppo-finetune | `c` | A | 0.100 +- 0.010 | 0.20 | -0.100 | lower |" in text
+    assert "| hnppo | `a` | FT | 0.000 +- 0.000 | 0.052 | -0.052 | lower |" in text  # the paper's own digits
+    assert "| hnppo | `a` | after-training success, avg of 6 | 1.000 +- 0.000 | 0.69 | +0.310 | higher |" in text
+    assert "30.0 min** of wall time" in "\n".join(report.wall_time_line([run("hnppo", "a", 0.8, 0.0),
+                                                                        run("ppo", "p", 0.2, 0.0),
+                                                                        run("hnppo-fc", "b", 0.8, 0.0)]))
+    assert report.paper_gap_table([dict(run("hnppo", "a", 0.8, 0.0), tasks=[0, 1])]) == []
 
 
 def test_findings_table_checks_each_claim_on_the_runs_that_test_it():
