@@ -91,7 +91,8 @@ def main(argv=None) -> dict:
         results[method] = run_cl.main(method_argv(args, method))
         walls[method] = time.time() - t0
     folders = [str(args.out / m) for m in methods]
-    report.main([*folders, "--out", str(args.out / "RESULTS.md"), "--plot", str(args.out / "curves.png")])
+    report.main([*folders, "--out", str(args.out / "RESULTS.md"), "--plot", str(args.out / "curves.png"),
+                 "--title", "Comparison with the paper"])
     summary = {m: {"accuracy": results[m]["metrics"]["mean"]["accuracy"],
                    "remembering": results[m]["metrics"]["mean"]["remembering"],
                    "study_wall_time_s": results[m]["wall_time_s"], "this_call_s": walls[m]} for m in methods}

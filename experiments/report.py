@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -453,7 +454,7 @@ def main(argv=None):
         if value is not None:
             command += f" {flag} {value}"
     if args.title != "Results":
-        command += f" --title '{args.title}'"
+        command += f" --title {shlex.quote(args.title)}"
     text = render(runs, title=args.title, notes=notes, command=command)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -547,7 +547,8 @@ def test_rollout_and_learn_compose_to_the_chunk():
     env = DoorEnv(cfg.env)
     agent = train.make_agent(cfg)
     key = jax.random.PRNGKey(3)
-    carry0 = train.make_begin_task(cfg, env)(agent.init(key), 1, 1, key)
+    begin = train.make_begin_task(cfg, env)
+    carry0 = jax.jit(lambda k: begin(agent.init(k), 1, 1, k))(key)  # one compile, not ~40 op-by-op ones
     rollout, learn = train.make_rollout(cfg, env), train.make_learn(cfg)
 
     @jax.jit
@@ -584,12 +585,16 @@ def test_correlated_exploration_noise():
                              rollout_steps=64, updates_per_task=1, epochs=1, minibatches=1, eval_every=1)
     env = DoorEnv(base.env)
     key = jax.random.PRNGKey(0)
-    # rho = 0 (every study's default path, run by the other tests) carries no noise state.
-    assert train.make_begin_task(base, env)(train.make_agent(base).init(key), 0, 0, key).noise is None
+    # rho = 0 (every study's default path, run by the other tests) carries no noise state. Whether the carry
+    # holds one is its structure: traced (eval_shape), not run. Run op by op, the two task starts cost ~30
+    # small compiles (each orthogonal init's fori_loop is a new program), so the rho > 0 start is jitted.
+    begin0 = train.make_begin_task(base, env)
+    assert jax.eval_shape(lambda k: begin0(train.make_agent(base).init(k), 0, 0, k), key).noise is None
     for rho in (0.9,):
         cfg = dataclasses.replace(base, noise_correlation=rho)
         agent = train.make_agent(cfg)
-        carry = train.make_begin_task(cfg, env)(agent.init(key), 0, 0, key)
+        begin = train.make_begin_task(cfg, env)
+        carry = jax.jit(lambda k: begin(agent.init(k), 0, 0, k))(key)
         assert carry.noise is not None
         actor, critic = agent.params(carry.agent, 0)
         carry, traj = jax.jit(train.make_rollout(cfg, env))(carry, actor, critic, 0)
