@@ -400,8 +400,8 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     r = _load(outs["hnppo"])
     acc = np.mean([cl_metrics(m)["accuracy"] for m in r["accuracy_matrix"]])
     assert f"{acc:.3f} +- " in text and "(0.81)" in text  # ours next to the paper's A for HN-PPO
-    # success, metrics, 2 curve rows, and the steps-to-0.9 table's header
-    assert text.count("| hnppo `") == 5 and text.count("| ppo `") == 5
+    # success, metrics, 2 curve rows, and the steps-to-0.9 table's header (ppo: and its two readings of R)
+    assert text.count("| hnppo `") == 5 and text.count("| ppo `") == 7
     assert "steps to 0.9" in text and f"R matrix of hnppo `{outs['hnppo']}`" in text
     h = r["config"]["hnppo"]
     rule = "on the generated network, head solved" if h["update_rule"] == "output" else "on theta"
@@ -439,7 +439,9 @@ def test_own_agent_reading_is_the_diagonal_kept(runs, tmp_path):
         o, c = np.asarray(own[key]), np.asarray(current[key])
         assert np.array_equal(o[:, 1, 0], c[:, 0, 0]), key  # task 0's own agent, later
         assert np.array_equal(o[:, 0], c[:, 0]) and np.array_equal(o[:, 1, 1], c[:, 1, 1]), key
-        assert not np.array_equal(c[:, 1, 0], c[:, 0, 0]) or key == "accuracy_matrix", key  # the readings differ
+    # the two readings differ where the scores are continuous (smoke successes and door angles are all 0)
+    assert not np.array_equal(np.asarray(current["distance_matrix"])[:, 1, 0],
+                              np.asarray(current["distance_matrix"])[:, 0, 0])
     for o, c in zip(own["accuracy_matrix"], current["accuracy_matrix"]):
         assert np.array_equal(own_agent_matrix(c), o)
     loaded = report.load_run(out)
