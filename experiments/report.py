@@ -34,7 +34,8 @@ PAPER = {
     "hnppo-fc-beta0": {"accuracy": 0.24, "forward_transfer": 0.03, "bwt_plus": 0.00, "remembering": 0.24},
 }
 METRIC_KEYS = ("accuracy", "forward_transfer", "bwt_plus", "remembering")
-# A new agent per task (hnppo_jax.train.FRESH_PER_TASK): R has two readings for these (own_agent_matrix).
+# A new agent per task: R has two readings for these (own_agent_matrix). The twin of
+# hnppo_jax.train.FRESH_PER_TASK, not imported: the trainer brings jax (~3 s); a test keeps the two equal.
 FRESH_PER_TASK = ("ppo", "hnppo-fresh")
 METRIC_NAMES = {"accuracy": "A", "forward_transfer": "FT", "bwt_plus": "BWT+", "remembering": "REM"}
 
@@ -246,15 +247,21 @@ def _after_training(r: dict) -> tuple[float, float]:
     return float(np.mean(per_seed)), float(np.std(per_seed) / np.sqrt(len(per_seed)))
 
 
+def six_task_run_per_method(runs: list[dict]) -> dict[str, dict]:
+    """Per method label, the run of all six tasks that speaks for it: the one with the most seeds (the first
+    listed among equals)."""
+    best = {}
+    for r in runs:
+        if len(r["tasks"]) == 6 and (r["label"] not in best or len(r["seeds"]) > len(best[r["label"]]["seeds"])):
+            best[r["label"]] = r
+    return best
+
+
 def paper_gap_table(runs: list[dict], tolerance: float = 0.05) -> list[str]:
     """Ours against the paper's table, per method (its six-task run with the most seeds) and figure: ours
     "agrees" where the paper's mean lies within max(2 SEM, ``tolerance``) of ours, else it is "higher" or
     "lower" than the paper's."""
-    best = {}
-    for r in runs:
-        if len(r["tasks"]) == 6 and r["label"] in PAPER:
-            if r["label"] not in best or len(r["seeds"]) > len(best[r["label"]]["seeds"]):
-                best[r["label"]] = r
+    best = {label: r for label, r in six_task_run_per_method(runs).items() if label in PAPER}
     if not best:
         return []
     lines = ["", f"## Ours against the paper's table (six-task runs; \"agrees\": the paper's mean within "
@@ -272,8 +279,7 @@ def paper_gap_table(runs: list[dict], tolerance: float = 0.05) -> list[str]:
             gap = mean - ref
             verdict = "agrees" if abs(gap) <= max(2 * sem, tolerance) else ("higher" if gap > 0 else "lower")
             lines.append(f"| {label} | `{r['folder']}` | {name} | {mean:.3f} +- {sem:.3f} | {_paper_figure(ref)} | "
-                         f"{gap:+.3f} | "
-                         f"{verdict} |")
+                         f"{gap:+.3f} | {verdict} |")
     return lines
 
 
@@ -284,10 +290,7 @@ def _paper_figure(x: float) -> str:
 
 def wall_time_line(runs: list[dict]) -> list[str]:
     """The six-task studies' wall time, summed over one run per method (the most seeds)."""
-    best = {}
-    for r in runs:
-        if len(r["tasks"]) == 6 and (r["label"] not in best or len(r["seeds"]) > len(best[r["label"]]["seeds"])):
-            best[r["label"]] = r
+    best = six_task_run_per_method(runs)
     if len(best) < 2:
         return []
     total = sum(r["wall_time_s"] for r in best.values())

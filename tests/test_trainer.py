@@ -389,7 +389,7 @@ def test_study_identity_ignores_sections_a_method_never_reads(tmp_path, capsys):
            "window-best stall check repeats with --restart-check last" in capsys.readouterr().err
 
 
-def test_report_renders_tables_from_results(runs, tmp_path):
+def test_report_renders_tables_from_results(runs, tmp_path, capsys):
     from experiments import report
 
     root, outs = runs
@@ -417,10 +417,12 @@ def test_report_renders_tables_from_results(runs, tmp_path):
     notes.write_text("## Why\n\nhand-written\n")
     titled = report.main([str(outs["ppo"]), "--title", "The comparison", "--notes", str(notes)])
     assert titled.startswith("# The comparison\n") and titled.rstrip().endswith("## Why\n\nhand-written")
-    for bad, message in ((["--notes", str(tmp_path / "none.md")], "not found"),
-                         (["--out", str(tmp_path)], "is a directory")):
+    capsys.readouterr()
+    for bad, message in ((["--notes", str(tmp_path / "none.md")], "none.md not found"),
+                         (["--out", str(tmp_path)], "is a directory; name the markdown file to write")):
         with pytest.raises(SystemExit):
             report.main([str(outs["ppo"]), *bad])
+        assert message in capsys.readouterr().err
 
 
 def test_own_agent_reading_is_the_diagonal_kept(runs, tmp_path):
@@ -462,6 +464,10 @@ def test_own_agent_matrix_keeps_each_earlier_tasks_diagonal():
     assert R[1, 0] == 0.2  # the input is not changed
     with pytest.raises(ValueError, match="square"):
         own_agent_matrix(np.zeros((2, 3)))
+    # the report keeps its own copy of the trainer's list (importing the trainer costs the report ~3 s of jax)
+    from experiments import report
+    from hnppo_jax import train
+    assert report.FRESH_PER_TASK == train.FRESH_PER_TASK
 
 
 def test_paper_gap_table_says_where_ours_and_the_paper_part():
