@@ -1,7 +1,7 @@
 """The paper's comparison in one command: each method over the same tasks and seeds, one study per method
 (its seeds vmapped in one program), then the report of them all.
 
-    python -m experiments.compare --tasks 0-5 --seeds 1,27182,31415 --preset cpu --out runs/compare
+    python -m experiments.compare --tasks 0-5 --seeds 100,200,300 --preset cpu --protocol adaptive --out runs/compare
 
 writes ``runs/compare/<method>/`` (each an ``experiments.run_cl`` study: results.json, curves, checkpoints)
 and ``runs/compare/RESULTS.md`` with ``curves.png`` / ``curves_R.png`` (``experiments.report``). Every
@@ -19,9 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-# The paper's six (SPEC section 5): the two PPO baselines, HN-PPO without transfer, HN-PPO with its
-# generated critic, with a fresh critic, and that one without the regularizer (beta = 0).
-METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
+from experiments.presets import HELD_OUT_SEEDS, TUNING_SEEDS
+
+# The paper's six (the two PPO baselines, HN-PPO without transfer, HN-PPO with its generated critic, with a
+# fresh critic, and that one without the regularizer) and the stored-network reference (ppo-stored).
+METHODS = ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,8 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default=",".join(METHODS),
                    help=f"comma-separated, run in this order (default: all six, {','.join(METHODS)})")
     p.add_argument("--tasks", default="0-5", help="as run_cl's --tasks (default 0-5)")
-    p.add_argument("--seeds", default="1,27182,31415", help="as run_cl's --seeds (default: the paper's three)")
+    p.add_argument("--seeds", default=",".join(map(str, HELD_OUT_SEEDS)),
+                   help="as run_cl's --seeds (default: the held-out seeds, which no tuning run used; the paper's and "
+                        f"the tuning runs' are {','.join(map(str, TUNING_SEEDS))})")
     p.add_argument("--preset", default="cpu", help="as run_cl's --preset (default cpu)")
+    p.add_argument("--protocol", default="adaptive", help="as run_cl's --protocol, the same for every method "
+                                                          "(default adaptive)")
     p.add_argument("--out", type=Path, required=True, help="the comparison's folder: one study per method in it")
     p.add_argument("--quiet", action="store_true", help="no per-chunk progress lines from the studies")
     return p
@@ -40,7 +46,7 @@ def method_argv(args, method: str) -> list[str]:
     """run_cl's arguments for ``method``'s study in the comparison (``--resume`` where its folder holds one)."""
     out = args.out / method
     argv = ["--method", method, "--tasks", args.tasks, "--seeds", args.seeds, "--preset", args.preset,
-            "--out", str(out)]
+            "--protocol", args.protocol, "--out", str(out)]
     if (out / "study.json").is_file():
         argv.append("--resume")
     if args.quiet:
@@ -103,7 +109,7 @@ def main(argv=None) -> dict:
     print(f"[compare] all {len(methods)} studies: {total / 60:.1f} min of study wall time; "
           f"{args.out / 'RESULTS.md'}", flush=True)
     (args.out / "compare.json").write_text(json.dumps({"methods": list(methods), "tasks": args.tasks,
-                                                       "seeds": args.seeds, "preset": args.preset,
+                                                       "seeds": args.seeds, "preset": args.preset, "protocol": args.protocol,
                                                        "summary": summary, "total_wall_time_s": total}, indent=1))
     return {"results": results, "summary": summary, "total_wall_time_s": total}
 

@@ -37,10 +37,11 @@ import sys
 from pathlib import Path
 
 
-from experiments.presets import HN_SCHEDULED, PRESETS
+from experiments.presets import PRESETS
 from hnppo_jax.hnppo import CRITIC_STARTS, TASK_STARTS
+from hnppo_jax.protocol import PROTOCOLS
 
-METHOD_CHOICES = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
+METHOD_CHOICES = ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
 
 
 # --------------------------------------------------------------------------------------------- parsing
@@ -103,14 +104,19 @@ def parse_updates(text: str) -> tuple[int, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hnppo_jax.train import RESTART_CHECKS, RESTART_SOURCES  # build_config imports hnppo_jax.train anyway
+    from hnppo_jax.protocol import RESTART_CHECKS, RESTART_SOURCES
 
     p = argparse.ArgumentParser(prog="python -m experiments.run_cl", description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHOD_CHOICES)}")
     p.add_argument("--tasks", type=parse_tasks, default=parse_tasks("0-5"), help="'0-5' or '0,2,3'")
     p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("1"), help="e.g. 1,27182,31415")
     p.add_argument("--preset", default="cpu", help=f"one of {', '.join(PRESETS)} (default cpu)")
-    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--protocol", default=None,
+                   help=f"the task protocol, one of {', '.join(PROTOCOLS)} (hnppo_jax/protocol.py): paper (the "
+                        "preset's fixed budgets, no schedule) or adaptive (budget scale, early end at 0.9 with "
+                        "the budget carried, stall restarts, critic reset); the same for every method. Default: "
+                        "adaptive, or with --resume the one the study ran")
+    p.add_argument("--out", required=True, type=Path, help="the study's folder (study.json, checkpoints, results)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
     p.add_argument("--branch-from", type=Path, default=None,
                    help="start --out from this study's checkpoint after --branch-after: allowed when the configs "
@@ -119,38 +125,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--branch-after", type=int, default=None, help="with --branch-from: the task position K")
     g = p.add_argument_group("overrides (default: the preset's / the method's)")
     g.add_argument("--updates-per-task", type=parse_updates, default=None,
-                   help="PPO updates per task: one int for every task, or one per task id 0-5 (e.g. "
-                        "144,144,216,216,216,216)")
+                   help="PPO updates per task before the protocol's budget scale: one int for every task, or one "
+                        "per task id 0-5 (e.g. 144,144,216,216,216,216)")
     g.add_argument("--restart-every", type=int, default=None,
-                   help="stall restart: after every N-th chunk of a task but the last, a seed whose training "
-                        "success over that chunk is below --restart-below begins the task again (0: off, the "
-                        "default; TrainConfig.restart_every)")
+                   help="protocol override: a stall restart after every N-th chunk of a task but the last for a "
+                        "seed whose training success is below --restart-below (0: off)")
     g.add_argument("--restart-below", type=float, default=None,
-                   help="stall restart: the training success below which a seed restarts (default 0.01)")
+                   help="protocol override: the training success below which a seed restarts (default 0.01)")
     g.add_argument("--restart-check", choices=RESTART_CHECKS, default=None,
-                   help="stall restart: the training success it reads, the window's last chunk (last, the "
-                        "default) or its best (window-best: restart only where every chunk of the window is "
-                        "below --restart-below; TrainConfig.restart_check)")
-    g.add_argument("--restart-start", choices=TASK_STARTS,
-                   default=None, help="HN-PPO: the task start a stall restart begins with (default: --task-start's; "
-                                      "TrainConfig.restart_start)")
+                   help="protocol override: what the stall check reads, the window's last chunk (last) or its best "
+                        "(window-best: restart only where every chunk of the window is below --restart-below)")
+    g.add_argument("--restart-start", choices=TASK_STARTS, default=None,
+                   help="protocol override: the task start a stall restart begins with (default: the method's own)")
     g.add_argument("--restart-source", choices=RESTART_SOURCES, default=None,
-                   help="HN-PPO: the network a stall restart starts from: the previous task's (previous, the "
-                        "default) or, restart K at task position p, position (p - 1 - K) mod p's, every earlier "
-                        "task's in turn (earlier), or restart 1 with --restart-start at the previous network and "
-                        "restart K >= 2 with --task-start at position (p - K) mod p's (reset-then-earlier; "
-                        "TrainConfig.restart_source)")
+                   help="protocol override: the network a stall restart starts from: the previous task's "
+                        "(previous); restart K at position p from position (p - 1 - K) mod p's (earlier); or "
+                        "restart 1 with --restart-start at the previous network and restart K >= 2 with the "
+                        "method's own start at position (p - K) mod p's (reset-then-earlier)")
     g.add_argument("--end-task-at", type=_rate_or_off, default=None,
-                   help="end a task after the first chunk in which every seed's training success is at least P "
-                        "(default: off, every task runs its whole budget, or the preset's HN schedule's; 'off' "
-                        "drops that; TrainConfig.end_task_at)")
-    g.add_argument("--no-schedule", action="store_true",
-                   help="hnppo/hnppo-fc: leave out the preset's task schedule (its per-task budgets, stall "
-                        "restart and early end; presets.HNSchedule): the baselines' budgets, every task run "
-                        "whole; the schedule's flags still apply")
+                   help="protocol override: end a task after the first chunk in which every seed's training "
+                        "success is at least P ('off': every task runs its whole budget)")
+    g.add_argument("--no-schedule", action="store_true", help=argparse.SUPPRESS)  # gone: a migration message
     g.add_argument("--carry-budget", action=argparse.BooleanOptionalAction, default=None,
-                   help="with --end-task-at: the chunks a task leaves unspent are added to the next task's "
-                        "budget (TrainConfig.carry_budget)")
+                   help="protocol override, with --end-task-at: the chunks a task leaves unspent are added to "
+                        "the next task's budget")
+    g.add_argument("--critic-reset", action=argparse.BooleanOptionalAction, default=None,
+                   help="protocol override: a new task's critic starts at a fresh PPO init (hnppo, ppo-finetune)")
+    help_of = {"--num-envs": "parallel training envs", "--rollout-steps": "policy steps per env per update",
+               "--steps-per-task": "policy steps per task (rounded up to whole evaluation periods), instead of "
+                                   "--updates-per-task",
+               "--epochs": "passes over each rollout", "--minibatches": "minibatches per epoch",
+               "--eval-every": "updates per evaluation period (the learning curve's and the host loop's chunk)",
+               "--eval-worlds": "held-out worlds per evaluation", "--episode-length": "policy steps per episode",
+               "--beta": "HN-PPO's output-regularizer weight", "--lr": "learning rate (PPO's Adam, or HN-PPO's)",
+               "--max-grad-norm": "gradient clip (global norm)", "--clip": "PPO ratio clip",
+               "--ent-coef": "entropy bonus weight", "--vf-coef": "value loss weight", "--adam-eps": "Adam epsilon",
+               "--gamma": "discount", "--gae-lambda": "GAE lambda", "--reward-clip": "normalized reward clip",
+               "--embedding-dim": "HN-PPO task embedding size", "--critic-lr": "hnppo-fc's fresh critic's rate",
+               "--head-lr": "HN-PPO (paper rule): the hypernetwork head's rate",
+               "--head-bias-lr": "HN-PPO (paper rule): the head bias's rate",
+               "--hidden-lr": "HN-PPO (paper rule): the hidden layers' rate",
+               "--embedding-lr": "HN-PPO (paper rule): the embeddings' rate",
+               "--mean-bound-coef": "penalty on policy means outside the action box (0: off)",
+               "--eval-seed": "the held-out worlds' seed", "--world-seed": "the training worlds' seed"}
     for flag, typ in [("--num-envs", int), ("--rollout-steps", int),
                       ("--steps-per-task", int), ("--epochs", int), ("--minibatches", int),
                       ("--eval-every", int), ("--eval-worlds", int), ("--episode-length", int),
@@ -160,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("--critic-lr", float), ("--head-lr", float), ("--head-bias-lr", float),
                       ("--hidden-lr", float), ("--embedding-lr", float), ("--mean-bound-coef", float),
                       ("--eval-seed", int), ("--world-seed", int)]:
-        g.add_argument(flag, type=typ, default=None)
+        g.add_argument(flag, type=typ, default=None, help=help_of[flag])
     g.add_argument("--noise-correlation", type=float, default=None,
                    help="exploration noise: lag-1 correlation rho in [0, 1) of each env's AR(1) noise within an "
                         "episode (0: independent per step, the reference; TrainConfig.noise_correlation)")
@@ -180,9 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "when that network already opens the new door on training worlds, else the output reset "
                         "(transfer-gated)")
     g.add_argument("--critic-start", choices=CRITIC_STARTS, default=None,
-                   help="HN-PPO with a generated critic and a task start other than drawn: a new task's critic "
-                        "starts at the previous task's (previous, the default) or at PPO's initial critic "
-                        "(reset; HNPPOConfig.critic_start)")
+                   help="hnppo: the generated critic's start at a new task, previous or reset: the same as "
+                        "--no-critic-reset / --critic-reset")
     g.add_argument("--start-keep", type=float, default=None,
                    help="previous-shrink-perturb start (--task-start or --restart-start): the previous actor's "
                         "share, the rest a fresh PPO init draw (default 0.5; HNPPOConfig.start_keep)")
@@ -202,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ppo/hnppo-fresh: evaluate earlier tasks with the current agent (default) or their own")
     p.add_argument("--compile-cache", default=os.environ.get("HNPPO_JAX_CACHE"),
                    help="JAX persistent compilation cache dir (default $HNPPO_JAX_CACHE; none if unset)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.add_argument("--stop-after-task", type=int, default=None, help=argparse.SUPPRESS)  # tests: interrupt
     return p
 
@@ -264,27 +280,17 @@ def build_config(args, parser):
     num_envs = pick(args.num_envs, pre.num_envs)
     rollout = pick(args.rollout_steps, pre.rollout_steps)
     eval_every = pick(args.eval_every, pre.eval_every)
-    # The preset's schedule for the HN methods that start from an earlier network (presets.HNSchedule).
-    sched = None if args.no_schedule or method not in HN_SCHEDULED else pre.hn_schedule
-    ups = pre.updates_per_task if sched is None else sched.updates_per_task
-    restart_every = pick(args.restart_every, 0 if sched is None else sched.restart_every)
-    # A restart turned off by the flag takes none of the preset's restart settings with it.
-    restart_start = args.restart_start if sched is None or not restart_every else pick(args.restart_start,
-                                                                                        sched.restart_start)
-    restart_source = pick(args.restart_source, "previous" if sched is None or not restart_every
-                          else sched.restart_source)
-    restart_check = pick(args.restart_check, "last" if sched is None or not restart_every
-                         else sched.restart_check)
-    end_task_at = args.end_task_at if sched is None else pick(args.end_task_at, sched.end_task_at)
-    if end_task_at == "off":  # the preset schedule's early end (and its carry) dropped
-        end_task_at = None
-    carry_budget = pick(args.carry_budget, sched is not None and sched.carry_budget and end_task_at is not None)
+    try:
+        protocol = resolve_protocol(args, method)
+    except ValueError as exc:
+        parser.error(str(exc))
+    ups = pre.updates_per_task
     if args.updates_per_task is not None:
         ups = args.updates_per_task * (len(ups) if len(args.updates_per_task) == 1 else 1)
     elif args.steps_per_task is not None:  # rounded up to whole updates, then to whole eval periods
         n = math.ceil(args.steps_per_task / (num_envs * rollout))
         ups = (math.ceil(n / eval_every) * eval_every,) * len(ups)
-    ups = tuple(ups)
+    ups = protocol.budgets(tuple(ups), eval_every)
     try:
         env_kw = {}
         if args.world_seed is not None:
@@ -306,7 +312,7 @@ def build_config(args, parser):
                    "--update-rule": args.update_rule, "--head-bias-lr": args.head_bias_lr,
                    "--hidden-lr": args.hidden_lr, "--embedding-lr": args.embedding_lr,
                    "--task-start": args.task_start, "--transfer-threshold": args.transfer_threshold,
-                   "--critic-start": args.critic_start, "--start-keep": args.start_keep}
+                   "--critic-start": args.critic_start}
         given = [flag for flag, v in hn_only.items() if v is not None]
         if method not in HN_METHODS and given:
             parser.error(f"{'/'.join(given)} apply to the hnppo methods, not {method}")
@@ -321,14 +327,13 @@ def build_config(args, parser):
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
             task_start=pick(args.task_start, hn_default.task_start),
-            critic_start=pick(args.critic_start, pick(pre.hnppo_critic_start, hn_default.critic_start)
-                              if method == "hnppo" else hn_default.critic_start),
+            critic_start="reset" if method == "hnppo" and protocol.critic_reset else hn_default.critic_start,
             transfer_threshold=pick(args.transfer_threshold, hn_default.transfer_threshold),
             start_keep=pick(args.start_keep, hn_default.start_keep),
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
         if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
             parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
-        if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, restart_start):
+        if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, protocol.restart_start):
             parser.error("--start-keep applies to the previous-shrink-perturb start (--task-start or "
                          f"--restart-start), not {hn.task_start!r}")
         ppo_loss = dataclasses.replace(
@@ -348,12 +353,68 @@ def build_config(args, parser):
             eval_worlds=pick(args.eval_worlds, pre.eval_worlds), gamma=pick(args.gamma, 0.99),
             gae_lambda=pick(args.gae_lambda, 0.95), reward_clip=pick(args.reward_clip, 10.0),
             eval_seed=pick(args.eval_seed, 0), noise_correlation=pick(args.noise_correlation, 0.0),
-            restart_every=restart_every, restart_below=pick(args.restart_below, 0.01),
-            restart_check=restart_check, restart_start=restart_start, restart_source=restart_source,
-            end_task_at=end_task_at, carry_budget=carry_budget)
+            protocol=protocol)
     except ValueError as exc:
         parser.error(str(exc))
     return config
+
+
+PROTOCOL_FLAGS = {"restart_every": "--restart-every", "restart_below": "--restart-below",
+                  "restart_check": "--restart-check", "restart_start": "--restart-start",
+                  "restart_source": "--restart-source", "end_task_at": "--end-task-at",
+                  "carry_budget": "--carry-budget", "critic_reset": "--critic-reset"}
+
+
+def resolve_protocol(args, method: str):
+    """The study's TaskProtocol: ``--protocol`` (default adaptive; with --resume and no --protocol, the one
+    recorded in --out), as ``method`` takes it, with the override flags applied (then named by
+    :func:`hnppo_jax.protocol.identify`: ``custom`` unless it equals a named one). ValueError, one line."""
+    from hnppo_jax.protocol import identify, named
+
+    if args.no_schedule:
+        raise ValueError("--no-schedule is gone: the task protocol is chosen with --protocol (paper: the preset's "
+                         "fixed budgets and no schedule)")
+    if args.protocol is not None:
+        base = named(args.protocol)
+    elif args.resume and (args.out / "study.json").is_file():
+        base = recorded_protocol(args.out)
+    else:
+        base = named("adaptive")
+    protocol = base.for_method(method)
+    changes = {}
+    for field, flag in PROTOCOL_FLAGS.items():
+        value = getattr(args, field, None)
+        if value is not None:
+            changes[field] = value
+    if args.critic_start is not None:
+        if method != "hnppo":
+            raise ValueError(f"--critic-start applies to hnppo, not {method}")
+        changes.setdefault("critic_reset", args.critic_start == "reset")
+    if changes.get("end_task_at") == "off":  # off takes the carried budget with it
+        changes["end_task_at"] = None
+        changes.setdefault("carry_budget", False)
+    if changes.get("restart_every") == 0:  # a restart turned off takes its settings with it
+        changes.update({k: v for k, v in (("restart_check", "last"), ("restart_start", None),
+                                         ("restart_source", "previous")) if k not in changes})
+    if not changes:
+        return protocol
+    import dataclasses
+
+    protocol = dataclasses.replace(protocol, name="custom", **changes)
+    return dataclasses.replace(protocol, name=identify(protocol, method))
+
+
+def recorded_protocol(out: Path):
+    """The protocol a study folder's study.json ran (a record from before the protocol was one object is
+    read through :func:`hnppo_jax.protocol.from_legacy`)."""
+    from hnppo_jax.protocol import protocol_from_dict
+    from hnppo_jax.protocol import from_legacy
+
+    try:
+        cfg = json.loads((out / "study.json").read_text())["config"]
+        return protocol_from_dict(from_legacy(cfg)["protocol"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--resume: {out}/study.json records no protocol this version can read ({exc})") from None
 
 
 def config_record(config, args) -> dict:
@@ -384,11 +445,13 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
                 oc, nc = old["config"], new["config"]  # name the config's own fields that differ
                 diff = [d for d in diff if d != "config"] + sorted(
                     f"config.{k}" for k in set(oc) | set(nc) if oc.get(k) != nc.get(k))
-            hint = ("; a study run before the cpu preset's window-best stall check repeats with --restart-check last"
-                    if diff == ["config.restart_check"] else
-                    "; a study run before the cpu preset's HN schedule repeats with --no-schedule --critic-start "
-                    "previous" if any(d.startswith(("config.restart", "config.end_task", "config.carry",
-                                                    "config.updates", "config.hnppo")) for d in diff) else "")
+            old_p, new_p = old["config"].get("protocol", {}), new["config"].get("protocol", {})
+            if isinstance(old_p, dict) and isinstance(new_p, dict) and old_p.get("name") != new_p.get("name"):
+                parser.error(f"--out {out} ran protocol {old_p.get('name')!r}, not {new_p.get('name')!r}: resume it "
+                             "with --resume and no --protocol (or choose another --out)")
+            hint = ("; a study run before the task protocol was one object repeats with --protocol paper and the "
+                    "protocol override flags" if any(d.startswith(("config.protocol", "config.updates")) for d in diff)
+                    else "")
             parser.error(f"--out {out} holds a different study (differs in {', '.join(diff)}); "
                          f"choose another --out{hint}")
         if not resume:

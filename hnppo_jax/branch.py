@@ -1,10 +1,10 @@
 """Branch a study from another study's checkpoint: the same first tasks, another schedule for the rest.
 
 A study's tasks up to position K are a pure function of its config, its keys and the host-side schedule
-decisions (the stall restarts and early ends of ``TrainConfig``'s ``SCHEDULE_FIELDS``) made on the way. A
-new study whose config differs from a finished one only in those fields (and the per-task budgets)
-therefore reproduces the finished
-one's first K + 1 tasks number for number, *if* its schedule makes the same decisions on them. This module
+decisions (the stall restarts and early ends of its task protocol, :mod:`hnppo_jax.protocol`) made on the
+way. A new study whose config differs from a finished one only in the protocol's host-side fields (and the
+per-task budgets) therefore reproduces the finished one's first K + 1 tasks number for number, *if* its
+protocol makes the same decisions on them. This module
 checks that on the recorded training curves (:func:`replay_schedule`) and, when it holds, seeds the new
 study's folder with the old one's checkpoints up to K (:func:`branch_study`), so ``run_study(resume=True)``
 goes on from task K + 1. Why: the six-task studies spend 12-70 minutes on tasks whose numbers an earlier
@@ -30,25 +30,24 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
     """``(task_chunks, restarts)`` that ``config``'s schedule gives positions ``0..upto`` of a study whose
     recorded progress is ``progress``, replayed on its per-chunk training success; :class:`BranchError` at
     the first decision (an early end, a restart, the budget) that differs from the recorded one."""
-    from hnppo_jax.train import carried_chunks, ends_task, stalled_seeds
-
+    protocol = config.protocol
     out_chunks, out_restarts = [], []
     for pos in range(upto + 1):
         curve, recorded = progress["curves"][pos], progress["task_chunks"][pos]
         success = curve["train_success"]
         recorded_restarts = progress["restarts"][pos]
         ran = recorded["run"]
-        budget = config.chunks(tasks[pos]) + carried_chunks(config, tasks, out_chunks)
+        budget = config.chunks(tasks[pos]) + protocol.carried_chunks(config.chunks, tasks, out_chunks)
         restarts = [[] for _ in success]
         run = None  # the chunks this schedule runs; None: more than the source ran
         for c in range(budget):
             if c >= ran:
                 break
             last = [s[c] for s in success]
-            if ends_task(config, c + 1, budget, last):
+            if protocol.ends_task(c + 1, budget, last):
                 run = c + 1
                 break
-            for i, stalled in enumerate(stalled_seeds(config, c + 1, budget, [s[:c + 1] for s in success])):
+            for i, stalled in enumerate(protocol.stalled_seeds(c + 1, budget, [s[:c + 1] for s in success])):
                 if stalled:
                     restarts[i].append(c + 1)
         else:
@@ -69,14 +68,14 @@ def _fired_restarts_start(config, progress: dict, upto: int) -> list:
     """For every restart recorded through position ``upto``: what ``config`` would begin it with (the
     attempt's number, which picks its keys, the start and the source slot). Two configs that agree on this
     list make the same restarted attempts."""
-    from hnppo_jax.train import restart_attempt, restart_plan
-
+    protocol = config.protocol
     out = []
     for pos in range(upto + 1):
         for chunks in progress["restarts"][pos]:
             for c in chunks:
-                attempt = restart_attempt(config, c) if config.restart_every else None
-                start, slot = restart_plan(config, pos, attempt or 0)  # attempt 0: the restart start, no source
+                attempt = protocol.restart_attempt(c) if protocol.restart_every else None
+                # attempt 0: the restart start, no source
+                start, slot = protocol.restart_plan(config.task_start, pos, attempt or 0)
                 out.append((pos, c, attempt, start, max(pos - 1, 0) if slot is None else slot))
     return out
 
@@ -111,6 +110,9 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
     skip = {"updates_per_task"} | (set() if config.is_hn else {"hnppo"})  # as study_identity
     a, b = ({k: v for k, v in json.loads(json.dumps(dataclasses.asdict(c.without_schedule()))).items()
              if k not in skip} for c in (old, config))
+    if a != b and a.get("protocol") != b.get("protocol"):
+        raise BranchError(f"--branch-from {source}: the protocols differ in the critic reset (it acts at every "
+                          "task start, so the first tasks would differ)")
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise BranchError(f"--branch-from {source}: the configs differ in {', '.join(diff)}, not only in the "

@@ -42,7 +42,8 @@ def study_record(config, tasks, seeds, per_task_eval: str = "current", method: s
                  preset: str | None = None) -> dict:
     """The study's identity (written to study.json, compared on resume); JSON-normalized."""
     rec = {"config": dataclasses.asdict(config), "method": method or config.method, "tasks": list(tasks),
-           "seeds": list(seeds), "preset": preset, "per_task_eval": per_task_eval}
+           "seeds": list(seeds), "preset": preset, "per_task_eval": per_task_eval,
+           "protocol": config.protocol.name}
     return json.loads(json.dumps(rec))
 
 
@@ -55,8 +56,9 @@ def study_identity(record: dict) -> dict:
     change of HN-PPO's defaults must not orphan a PPO study's checkpoints."""
     from hnppo_jax.train import HN_METHODS
 
-    # Where a branch's first tasks came from (hnppo_jax.branch) changes none of its numbers.
-    record = {k: v for k, v in record.items() if k != "branched_from"}
+    # Where a branch's first tasks came from (hnppo_jax.branch) changes none of its numbers; the protocol's
+    # name is compared through the config's own (a record from before it was one object has none).
+    record = {k: v for k, v in record.items() if k not in ("branched_from", "protocol")}
     if not isinstance(record.get("config"), dict):
         return record
     try:
@@ -74,9 +76,10 @@ def config_from_study(study: dict):
     from door_mjx.env import EnvConfig
     from hnppo_jax.hnppo import HNPPOConfig
     from hnppo_jax.ppo_agent import PPOAgentConfig
+    from hnppo_jax.protocol import from_legacy, protocol_from_dict
     from hnppo_jax.train import TrainConfig
 
-    cfg = dict(study["config"])
+    cfg = from_legacy(dict(study["config"]))  # a record from before the protocol was one object
 
     def rebuild(cls, d):
         d = dict(d)
@@ -92,8 +95,9 @@ def config_from_study(study: dict):
 
     return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
                        hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
+                       protocol=protocol_from_dict(cfg["protocol"]),
                        **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
-                          if k not in ("method", "env", "hnppo", "ppo")})
+                          if k not in ("method", "env", "hnppo", "ppo", "protocol")})
 
 
 # --------------------------------------------------------------------------------------------- programs
@@ -146,12 +150,12 @@ def finite_guard_program():
 
 
 @functools.lru_cache(maxsize=None)
-def agent_programs(config, layout=None):
+def agent_programs(config, layout=None, start=None):
     """Small agent-only programs (no env but the transfer gate's): init, task start, per-slot actor, and
-    the per-seed fresh reward normalizers."""
+    the per-seed fresh reward normalizers. ``start``: the fine-tuning agents' task start (make_agent)."""
     from hnppo_jax import train
 
-    agent = train.make_agent(config, get_env(config.env))
+    agent = train.make_agent(config, get_env(config.env), start=start)
     init = seed_program(lambda seed: agent.init(train.init_key(train.seed_key(seed))), (0,), layout)
     keys = seed_program(lambda seed, task: train.split_task_key(train.task_key(train.seed_key(seed), task)),
                         (0, None), layout)
@@ -467,7 +471,7 @@ def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: 
     fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
     :func:`reset_program`; all built for ``layout``). ``attempt`` > 0: the keys of that stall restart
     (``TrainConfig.restart_every``). ``source``: the earlier slot the start begins at (None: the previous;
-    :func:`hnppo_jax.train.restart_source_slot`)."""
+    :meth:`hnppo_jax.protocol.TaskProtocol.restart_plan`)."""
     from hnppo_jax import train
 
     slot = train.agent_slot(config, pos)
@@ -531,15 +535,19 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     on = {} if layout is None else {"layout": layout}
     # The task scheduling (restart, early end) shapes no program: every study shares the compiled programs.
     progs = agent_programs(config.without_schedule(), **on)
-    # A stall restart begins with a task start of its own (TrainConfig.restart_start, train.restart_plan):
+    protocol = config.protocol
+    # A stall restart begins with a task start of its own (the protocol's restart_start and restart_plan):
     # per start, its config and programs, built when a restart first needs them.
-    start_programs = {config.hnppo.task_start: (config, progs)} if config.is_hn else {None: (config, progs)}
+    start_programs = {config.task_start: (config, progs)}
 
     def programs_starting(start):
         if start not in start_programs:
             c = config.without_schedule()  # (its schedule's checks are of the study's own start)
-            c = dataclasses.replace(c, hnppo=dataclasses.replace(c.hnppo, task_start=start))
-            start_programs[start] = (c, agent_programs(c, **on))
+            if config.is_hn:
+                c = dataclasses.replace(c, hnppo=dataclasses.replace(c.hnppo, task_start=start))
+                start_programs[start] = (c, agent_programs(c, **on))
+            else:  # the fine-tuning agents take the start as an argument; a new agent per task has one
+                start_programs[start] = (c, agent_programs(c, **on, **({} if start == "fresh" else {"start": start})))
         return start_programs[start]
     chunk = chunk_program(config.program_key(), **on)
     reset_envs = reset_program(config.env, config.num_envs, **on)
@@ -596,7 +604,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
         good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
         steps_task = 0
         # From the record, so a resumed study gives each task the budget the uninterrupted one would.
-        n_chunks = config.chunks(task) + train.carried_chunks(config, tasks, progress["task_chunks"])
+        n_chunks = config.chunks(task) + protocol.carried_chunks(config.chunks, tasks, progress["task_chunks"])
         ended_early = False
         restarts: list[list[int]] = [[] for _ in seeds]  # per seed, the chunks after which it restarted
         for c in range(n_chunks):
@@ -639,16 +647,16 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - t_start)} eta {eta}")
             # Before the restart: a task that ends restarts no seed.
             last = [curve["train_success"][s][-1] for s in range(n_seeds)]
-            if train.ends_task(config, c + 1, n_chunks, last):
+            if protocol.ends_task(c + 1, n_chunks, last):
                 ended_early = True
-                log(f"[{label}] task {task} chunk {c + 1}: training success >= {config.end_task_at} in every seed; "
+                log(f"[{label}] task {task} chunk {c + 1}: training success >= {protocol.end_task_at} in every seed; "
                     f"the task ends, {n_chunks - c - 1} chunks unspent"
-                    + (" (passed to the next task)" if config.carry_budget and pos + 1 < len(tasks) else ""))
+                    + (" (passed to the next task)" if protocol.carry_budget and pos + 1 < len(tasks) else ""))
                 break
-            stalled = np.asarray(train.stalled_seeds(config, c + 1, n_chunks, curve["train_success"]))
+            stalled = np.asarray(protocol.stalled_seeds(c + 1, n_chunks, curve["train_success"]))
             if stalled.any():
-                attempt = train.restart_attempt(config, c + 1)
-                start, source = train.restart_plan(config, pos, attempt) if config.is_hn else (None, None)
+                attempt = protocol.restart_attempt(c + 1)
+                start, source = protocol.restart_plan(config.task_start, pos, attempt)
                 again, _ = begin_task(*programs_starting(start), reset_envs, seeds_arr, agents, pos, task,
                                       attempt=attempt, source=source)
                 chosen = place(jnp.asarray(stalled), layout)
@@ -656,10 +664,10 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 good = select_seeds(chosen, (again.agent, again.reward_norm), good)
                 for s in np.flatnonzero(stalled):
                     restarts[s].append(c + 1)
-                log(f"[{label}] task {task} chunk {c + 1}: training success below {config.restart_below} "
-                    + ("" if config.restart_check == "last" else "in every chunk of the window ") + "in "
+                log(f"[{label}] task {task} chunk {c + 1}: training success below {protocol.restart_below} "
+                    + ("" if protocol.restart_check == "last" else "in every chunk of the window ") + "in "
                     f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
-                    f"(stall restart {attempt}" + ("" if start is None else f", start {start}")
+                    f"(stall restart {attempt}" + ("" if start == "fresh" else f", start {start}")
                     + (")" if source is None else f", from task {tasks[source]}'s network)"))
         agents = carry.agent
         if fresh:
@@ -674,7 +682,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                 door_row[:, q] = [curve["door_angle"][s][-1] for s in range(n_seeds)]
                 dist_row[:, q] = [curve["distance"][s][-1] for s in range(n_seeds)]
                 continue
-            if config.is_hn and not fresh:
+            if config.scores_by_slot:
                 actor = progs["actor"](agents, train.agent_slot(config, min(pos, q)))
             elif fresh and per_task_eval == "own" and q < pos:
                 actor = actors[q]

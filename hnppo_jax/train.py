@@ -42,92 +42,37 @@ from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_head_session, make_upd
 from hnppo_jax.networks import actor_apply, critic_apply, gaussian_log_prob, gaussian_sample
 from hnppo_jax.ppo import (PPOBatch, RewardNormalizerState, compute_gae, normalize_advantages,
                            reward_normalizer_init, reward_normalizer_update)
-from hnppo_jax.ppo_agent import (PPOAgentConfig, make_ppo_update_step, ppo_agent_init,
-                                 ppo_agent_reset_optimizer)
+from hnppo_jax.ppo_agent import (PPOAgentConfig, finetune_begin, finetune_params, hn_layout_init,
+                                 make_ppo_update_step, ppo_agent_init, ppo_agent_reset_optimizer)
+from hnppo_jax.protocol import TaskProtocol
 
-METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
+METHODS = ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc")
 HN_METHODS = ("hnppo-fresh", "hnppo", "hnppo-fc")
 FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
-
-
-# TrainConfig fields that only schedule chunks on the host (which task, when to restart or end it).
-RESTART_SOURCES = ("previous", "earlier", "reset-then-earlier")
-RESTART_CHECKS = ("last", "window-best")
-SCHEDULE_FIELDS = ("restart_every", "restart_below", "restart_check", "restart_start", "restart_source",
-                   "end_task_at", "carry_budget")
+FRESH_CRITIC = ("ppo", "hnppo-fresh", "hnppo-fc", "ppo-stored")  # a new critic at every task, by the method
+FINETUNE_METHODS = ("ppo-finetune", "ppo-stored")  # one plain agent through the sequence, a copy kept per task
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """One study's hyperparameters (defaults: the paper's budgets, see experiments/presets.py).
 
-    ``updates_per_task[t]`` is the number of PPO updates on task id ``t`` (each ``num_envs * rollout_steps``
-    policy steps) and must be a multiple of ``eval_every`` (the learning-curve period, also the host-side
-    chunk). ``ppo`` holds the plain-PPO baselines' settings, ``hnppo`` the HN-PPO ones (its
-    ``generated_critic`` is set from the method). ``ppo-finetune`` restarts its Adam state at every task
-    (as HN-PPO does), keeping the networks.
+    ``updates_per_task[t]``: the PPO updates on task id ``t`` (each ``num_envs * rollout_steps`` policy
+    steps), a multiple of ``eval_every`` (the learning-curve period and the host-side chunk); what runs,
+    after the protocol's budget scale. ``protocol``: the task protocol (:mod:`hnppo_jax.protocol`: early
+    end, stall restarts, critic reset). ``ppo`` holds the plain-PPO agents' settings, ``hnppo`` the HN-PPO
+    ones (its ``generated_critic`` is set from the method).
+
+    Methods: ``ppo`` (a new agent per task), ``ppo-finetune`` (one agent through the sequence, its Adam
+    restarted at every task, a copy of its network kept per task for the protocol's restarts; scored with
+    the current agent), ``ppo-stored`` (the same fine-tuning scored with each task's own copy, the
+    perfect-memory reference; its keys are laid out as hnppo-fc's so that the two are one computation up
+    to rounding, docs/DECISIONS.md "The stored-network reference"), ``hnppo-fresh``, ``hnppo``, ``hnppo-fc``.
 
     ``noise_correlation`` (rho): the rollout's exploration noise. 0 (the reference) draws each step's
-    standard-normal noise independently. rho > 0 makes each env's noise an AR(1) process within an episode,
-    ``eps_t = rho eps_(t-1) + sqrt(1 - rho^2) z_t`` (a fresh draw at each episode start): still N(0, 1) at
-    every step, so the PPO ratio keeps the policy's Gaussian log-prob, but the motion it explores is held for
-    about (1 + rho) / (1 - rho) steps. Temporally correlated action noise (Ornstein-Uhlenbeck in DDPG,
-    Lillicrap et al. 2016; coloured noise, Eberhard et al. ICLR 2023; gSDE in PPO, Raffin et al. CoRL 2021)
-    is the usual answer to tasks that need one direction sustained, as the lever doors do.
-
-    ``restart_every`` (chunks; 0: off, the reference) and ``restart_below``: the stall restart, a named
-    extension. After every ``restart_every``-th chunk of a task but the last, each seed whose training
-    success over that chunk is below ``restart_below`` begins the task again from the state it started the
-    task with (the method's own task start, drawn with a new key: a new embedding or fresh agent, new envs),
-    and the task's budget goes on counting. Why: a lever door is found by a seed or never (every method's
-    success curve jumps from 0 to ~1 within 0.4M steps, at a time spread over the whole budget), and on the
-    push doors an attempt that has not found it by mid-task finds it less often later than a new attempt
-    does (``python -m experiments.discovery``). On the pull doors that rate is flat, and the restart study
-    found them in none of 18 attempts (README, "When the lever doors are found"): it stays off in the
-    presets. The decision reads only the training rollouts (never the held-out evaluation).
-    ``restart_start`` (HN methods; None: the study's own ``hnppo.task_start``): the task start a restarted
-    attempt begins with. Why: the start that keeps the previous network's motion finds a door that opens
-    the same way (a lever-pull door after the pull doors: 6 of 9 seeds, 5 by chunk 3, in the three
-    previous-start studies) and mostly misses one that opens the other way (the push doors after them: 2 of
-    16 attempts that did not transfer),
-    while the output-layer reset does the opposite (3 of 9 on the first lever-pull door, none by chunk 3;
-    the push doors in most seeds). Beginning with one and restarting a stalled attempt with the other needs
-    no knowledge of which way the door opens.
-    ``restart_source`` (HN methods, with a restart start other than ``drawn``): the network a restarted
-    attempt starts from. ``previous`` (the default): the previous task's, as the first attempt.
-    ``earlier``: restart K of the task at position p starts from the task at position
-    ``(p - 1 - K) mod p``, so the restarts go back through every earlier task's network in turn. Why: the
-    start network, not the rollout noise, decides a lever-pull door: from one seed's task-1 network four
-    key draws all missed the first lever-pull door (the other two seeds found it in all four), and from
-    the same seed's task-0 network it was found in chunks 4-6 in all three draws measured
-    (docs/runs/probe-attempts). In the tasks 0-3 study with it (docs/runs/hnppo-earlier-0-3-3s) that seed
-    opened the lever-pull pair on its third restart, the second from task 0, and every task reached 0.9 in
-    every seed (A 0.981); a window of 6 chunks is at the edge of the 4-6 such a restart needs.
-    ``reset-then-earlier`` (with a ``restart_start`` other than the study's task start): restart 1 begins
-    with ``restart_start`` at the previous network, restart K >= 2 with the study's own task start at
-    position ``(p - K) mod p``'s network. Why: the two measured fixes need opposite first restarts. A push
-    door after the pull doors is found after an output reset of the previous network (the combined study,
-    docs/runs/hnppo-combined-0-5-3s: both stalled seeds on task 4 passed 0.9 within 1.4M steps of restart
-    1), and gets a budget of about two restarts; a lever-pull miss is fixed by an older network kept (the
-    earlier study), and its task gets the largest budget. So the reset goes first and the earlier networks,
-    kept, follow in turn. (K counts restart windows, as the restart's keys do: a seed that first stalls in
-    window 2 begins with the earlier network, not the reset.)
-    ``restart_check``: what the stall check reads. ``last`` (the default): the training success of the
-    window's last chunk. ``window-best``: the best chunk of the window (the ``restart_every`` chunks since
-    the last check; a seed restarts only where every one of them is below ``restart_below``). Why: a seed
-    that has begun to find a door does not succeed in every chunk. In docs/runs/hnppo-fc-sched-0-5-3s seed
-    31415's reset attempt on task 4 reached 0.021 and 0.040 in chunks 10-11, then 0.001 in chunk 12, the
-    one chunk ``last`` reads, and was restarted into four pull-door networks that never found the door.
-
-    ``end_task_at`` (None: off, the reference) and ``carry_budget``: the task's budget as a cap, a named
-    extension. A task ends after the first chunk in which every seed's training success is at least
-    ``end_task_at`` (the seeds move through the tasks together, so one seed still searching keeps the task
-    going for all); with ``carry_budget`` the chunks it left unspent are added to the next task's budget,
-    so the study never runs more policy steps per seed than ``updates_per_task`` sums to. Why: the doors
-    differ by 10x in what they need (task 1 is learned in 0.2M steps after task 0, the lever-pull doors
-    are found at a flat, low rate over the whole budget: ``python -m experiments.discovery``), so a
-    fixed budget per task spends most of a study where nothing is left to learn. Like the restart, the
-    decision reads only the training rollouts.
+    standard-normal noise independently; rho > 0 makes each env's noise an AR(1) process within an episode,
+    ``eps_t = rho eps_(t-1) + sqrt(1 - rho^2) z_t`` (a fresh draw at each episode start), still N(0, 1) at
+    every step (temporally correlated exploration: DDPG's OU noise, Raffin et al.'s gSDE).
     """
 
     method: str = "hnppo"
@@ -146,13 +91,7 @@ class TrainConfig:
     reward_clip: float = 10.0
     eval_seed: int = 0
     noise_correlation: float = 0.0
-    restart_every: int = 0
-    restart_below: float = 0.01
-    restart_check: str = "last"
-    restart_start: str | None = None
-    restart_source: str = "previous"
-    end_task_at: float | None = None
-    carry_budget: bool = False
+    protocol: TaskProtocol = TaskProtocol()
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -181,51 +120,8 @@ class TrainConfig:
         if isinstance(self.noise_correlation, bool) or not (
                 isinstance(self.noise_correlation, (int, float)) and 0.0 <= self.noise_correlation < 1.0):
             raise ValueError(f"noise_correlation must be in [0, 1), got {self.noise_correlation!r}")
-        if isinstance(self.restart_every, bool) or not isinstance(self.restart_every, int) or self.restart_every < 0:
-            raise ValueError(f"restart_every must be an int >= 0 (chunks; 0: no stall restart), got {self.restart_every!r}")
-        if isinstance(self.restart_below, bool) or not (
-                isinstance(self.restart_below, (int, float)) and 0.0 <= self.restart_below <= 1.0):
-            raise ValueError(f"restart_below must be a training success rate in [0, 1], got {self.restart_below!r}")
-        if self.restart_check not in RESTART_CHECKS:
-            raise ValueError(f"restart_check must be one of {RESTART_CHECKS}, got {self.restart_check!r}")
-        if self.restart_check != "last" and not self.restart_every:
-            raise ValueError("restart_check is what the stall restart reads: set restart_every too")
-        if self.end_task_at is not None and (isinstance(self.end_task_at, bool) or not (
-                isinstance(self.end_task_at, (int, float)) and 0.0 < self.end_task_at <= 1.0)):
-            raise ValueError(f"end_task_at must be a training success rate in (0, 1] or None (off), "
-                             f"got {self.end_task_at!r}")
-        if not isinstance(self.carry_budget, bool):
-            raise ValueError(f"carry_budget must be a bool, got {self.carry_budget!r}")
-        if self.carry_budget and self.end_task_at is None:
-            raise ValueError("carry_budget passes on the chunks a task leaves unspent, and only end_task_at "
-                             "ends a task early: set end_task_at too")
-        if self.restart_start is not None:
-            from hnppo_jax.hnppo import TASK_STARTS
-
-            if self.restart_start not in TASK_STARTS:
-                raise ValueError(f"restart_start must be one of {TASK_STARTS} or None, got {self.restart_start!r}")
-            if not self.is_hn or self.method == "hnppo-fresh":
-                raise ValueError(f"restart_start chooses an HN-PPO task start; {self.method} has none to choose")
-            if not self.restart_every:
-                raise ValueError("restart_start is the start of a stall restart: set restart_every too")
-            dataclasses.replace(self.hnppo, task_start=self.restart_start)  # HNPPOConfig's own checks of the pair
-        if self.restart_source not in RESTART_SOURCES:
-            raise ValueError(f"restart_source must be one of {RESTART_SOURCES}, got {self.restart_source!r}")
-        if self.restart_source != "previous":
-            if not self.is_hn or self.method == "hnppo-fresh":
-                raise ValueError(f"restart_source picks an earlier task's network; {self.method} starts from none")
-            if not self.restart_every:
-                raise ValueError("restart_source is where a stall restart starts: set restart_every too")
-            if self.restart_task_start == "drawn":
-                raise ValueError("restart_source needs a restart start that begins at an earlier network "
-                                 "(previous, previous-output-reset, ...), not 'drawn'")
-            if self.restart_source == "reset-then-earlier":
-                if self.restart_task_start == self.hnppo.task_start:
-                    raise ValueError("restart_source='reset-then-earlier' alternates two starts: set a "
-                                     f"restart_start other than the task start {self.hnppo.task_start!r}")
-                if self.hnppo.task_start == "drawn":
-                    raise ValueError("restart_source='reset-then-earlier' begins later restarts with the task "
-                                     "start at an earlier network: the task start cannot be 'drawn'")
+        if not isinstance(self.protocol, TaskProtocol):
+            raise ValueError(f"protocol must be a hnppo_jax.protocol.TaskProtocol, got {type(self.protocol).__name__}")
         if not self.reward_clip > 0:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
@@ -239,11 +135,33 @@ class TrainConfig:
         want_generated = self.method != "hnppo-fc"
         if self.is_hn and self.hnppo.generated_critic != want_generated:
             object.__setattr__(self, "hnppo", dataclasses.replace(self.hnppo, generated_critic=want_generated))
+        if self.method == "hnppo":  # the generated critic's reset is the protocol's decision
+            if self.protocol.critic_reset and self.hnppo.critic_start != "reset":
+                object.__setattr__(self, "hnppo", dataclasses.replace(self.hnppo, critic_start="reset"))
+            elif not self.protocol.critic_reset and self.hnppo.critic_start == "reset":
+                raise ValueError("hnppo's critic reset is the protocol's: use a protocol with critic_reset=True, "
+                                 "not HNPPOConfig.critic_start='reset'")
+        self.protocol.check_method(self.method, self.task_start)
+        if self.protocol.restart_start is not None and self.is_hn:
+            dataclasses.replace(self.hnppo, task_start=self.protocol.restart_start)  # HNPPOConfig's own checks
+
+    @property
+    def task_start(self) -> str:
+        """The method's own start of a new task: HN-PPO's ``hnppo.task_start``, ``previous`` for the
+        fine-tuning methods, ``fresh`` for a new agent per task."""
+        if self.method in FRESH_PER_TASK:
+            return "fresh"
+        return self.hnppo.task_start if self.is_hn else "previous"
 
     @property
     def restart_task_start(self) -> str:
-        """The HN-PPO task start a stall restart begins with (``restart_start``, else the study's own)."""
-        return self.restart_start or self.hnppo.task_start
+        """The task start a stall restart begins with (the protocol's ``restart_start``, else the method's)."""
+        return self.protocol.restart_task_start(self.task_start)
+
+    @property
+    def scores_by_slot(self) -> bool:
+        """Whether R[i][j] reads task min(i, j)'s network (the HN methods that carry one, ppo-stored)."""
+        return self.method in ("hnppo", "hnppo-fc", "ppo-stored")
 
     @property
     def is_hn(self) -> bool:
@@ -263,16 +181,17 @@ class TrainConfig:
     def program_key(self) -> "TrainConfig":
         """The fields that shape the compiled chunk program (method -> agent kind; budgets dropped)."""
         kind = "hnppo-fc" if self.method == "hnppo-fc" else ("hnppo" if self.is_hn else "ppo")
+        # The chunk program never reads the protocol (the critic reset acts at the task start).
+        protocol = TaskProtocol(name="-", critic_reset=kind == "hnppo" and self.protocol.critic_reset)
         return dataclasses.replace(
-            self.without_schedule(), method=kind, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1,
+            self, method=kind, protocol=protocol, updates_per_task=(self.eval_every,) * NUM_TASKS, eval_worlds=1,
             eval_seed=0, hnppo=self.hnppo if self.is_hn else HNPPOConfig(),
             ppo=PPOAgentConfig() if self.is_hn else self.ppo)
 
     def without_schedule(self) -> "TrainConfig":
-        """This config with the host-side task scheduling at its defaults (off): the stall restart and the
-        early end shape no compiled program."""
-        off = {f.name: f.default for f in dataclasses.fields(self) if f.name in SCHEDULE_FIELDS}
-        return dataclasses.replace(self, **off)
+        """This config with the protocol's host-side scheduling off (:meth:`TaskProtocol.host_free`): the
+        stall restart and the early end shape no compiled program."""
+        return dataclasses.replace(self, protocol=self.protocol.host_free())
 
 
 # --------------------------------------------------------------------------------------------- agents
@@ -298,8 +217,10 @@ class Agent(NamedTuple):
     close: Callable = _same
 
 
-def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
-    """``env`` is used (built from ``config.env`` when None) only by the transfer-gated HN-PPO start."""
+def make_agent(config: TrainConfig, env: DoorEnv | None = None, start: str | None = None) -> Agent:
+    """``env`` is used (built from ``config.env`` when None) only by the transfer-gated HN-PPO start.
+    ``start`` (fine-tuning methods; None: ``previous``): the task start ``begin`` makes, one of
+    :data:`hnppo_jax.protocol.CARRIED_STARTS` (HN-PPO's comes from ``config.hnppo.task_start``)."""
     method = config.method
     if config.is_hn:
         hc = config.hnppo
@@ -335,76 +256,33 @@ def make_agent(config: TrainConfig, env: DoorEnv | None = None) -> Agent:
         return Agent(init, begin, params, make_update_step(hc))
 
     pc = config.ppo
+    if config.method == "ppo":
+        def init(key):
+            return ppo_agent_init(key, pc)
+
+        def begin(state, slot, key, task_id, source=None):  # a new agent at every task (a restart too)
+            return ppo_agent_init(key, pc)
+
+        return Agent(init, begin, lambda state, slot: (state.actor, state.critic), make_ppo_update_step(pc))
+
+    # The fine-tuning methods: one agent, a copy of its network per task (hnppo_jax.ppo_agent.finetune_begin).
+    stored = config.method == "ppo-stored"
+    n_slots = config.hnppo.max_tasks
+    task_start = start or config.task_start
+    fresh_critic = stored or config.protocol.critic_reset
 
     def init(key):
-        return ppo_agent_init(key, pc)
+        return (hn_layout_init(key, pc, n_slots) if stored else ppo_agent_init(key, pc, stored_slots=n_slots))
 
-    def begin(state, slot, key, task_id, source=None):  # source: HN-PPO's only (TrainConfig refuses it here)
-        if method == "ppo":
-            return ppo_agent_init(key, pc)
-        return ppo_agent_reset_optimizer(state, pc)  # ppo-finetune: keep the networks, restart Adam
+    def begin(state, slot, key, task_id, source=None):
+        return finetune_begin(state, slot, key, pc, start=task_start, source=source, fresh_critic=fresh_critic,
+                              critic_at_first=stored, start_keep=config.hnppo.start_keep)
 
     def params(state, slot):
-        return state.actor, state.critic
+        # ppo-stored scores task j with its own copy; ppo-finetune with the current agent.
+        return finetune_params(state, slot) if stored else (state.actor, state.critic)
 
     return Agent(init, begin, params, make_ppo_update_step(pc))
-
-
-# The host-side schedule's decisions after 1-based ``chunk`` of a task's ``n_chunks`` (none after its last),
-# from each seed's training success over that chunk: shared by the study loop and the branch's replay of it.
-
-
-def ends_task(config: TrainConfig, chunk: int, n_chunks: int, train_success) -> bool:
-    """``TrainConfig.end_task_at``: every seed at least the threshold ends the task after this chunk."""
-    return (config.end_task_at is not None and chunk < n_chunks
-            and all(s >= config.end_task_at for s in train_success))
-
-
-def stalled_seeds(config: TrainConfig, chunk: int, n_chunks: int, train_success) -> list[bool]:
-    """Per seed, whether a stall restart (``TrainConfig.restart_every``) begins it again after this chunk.
-    ``train_success[s]`` is seed s's training success per chunk of this task so far (chunks 1..``chunk``);
-    ``TrainConfig.restart_check`` says which of the window's chunks the check reads."""
-    due = bool(config.restart_every) and chunk % config.restart_every == 0 and chunk < n_chunks
-    if not due:
-        return [False] * len(train_success)
-    for s in train_success:
-        if len(s) < chunk:
-            raise ValueError(f"stalled_seeds needs every chunk of the task up to chunk {chunk}, got {len(s)}")
-    window = chunk - 1 if config.restart_check == "last" else chunk - config.restart_every
-    return [max(s[window:chunk]) < config.restart_below for s in train_success]
-
-
-def restart_attempt(config: TrainConfig, chunk: int) -> int:
-    """The number of the stall restart after this chunk (it picks the restart's keys and source)."""
-    return chunk // config.restart_every
-
-
-def carried_chunks(config: TrainConfig, tasks, task_chunks: list[dict]) -> int:
-    """What the tasks recorded in ``task_chunks`` left unspent for the next (``TrainConfig.carry_budget``):
-    their own budgets less the chunks they ran (a recorded budget already holds what it was passed, so it
-    is not the base)."""
-    if not config.carry_budget:
-        return 0
-    return sum(config.chunks(tasks[q]) - tc["run"] for q, tc in enumerate(task_chunks))
-
-
-def restart_source_slot(config: TrainConfig, position: int, attempt: int) -> int | None:
-    """The slot a stall restart ``attempt`` (>= 1) of the task at ``position`` starts from under
-    ``config.restart_source`` (None: the task start's own, the previous slot)."""
-    return restart_plan(config, position, attempt)[1]
-
-
-def restart_plan(config: TrainConfig, position: int, attempt: int) -> tuple[str, int | None]:
-    """``(task_start, source_slot)`` of stall restart ``attempt`` (>= 1) of the task at ``position``: the
-    HN-PPO task start it begins with and the earlier slot whose network that start reads (None: the
-    previous slot, as the first attempt), under ``config.restart_source``."""
-    if config.restart_source == "previous" or position < 1 or attempt < 1:
-        return config.restart_task_start, None
-    if config.restart_source == "earlier":
-        return config.restart_task_start, (position - 1 - attempt) % position
-    if attempt == 1:  # reset-then-earlier
-        return config.restart_task_start, None
-    return config.hnppo.task_start, (position - attempt) % position
 
 
 def agent_slot(config: TrainConfig, position: int) -> int:

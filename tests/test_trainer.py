@@ -16,7 +16,7 @@ from hnppo_jax import study as study_lib
 from hnppo_jax.metrics import cl_metrics
 
 METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
-SMOKE = ["--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--quiet"]
+SMOKE = ["--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--protocol", "paper", "--quiet"]
 # hnppo-fc runs with the transfer-gated start: its gate is then covered end to end at no extra compile
 # (hnppo-fc has its own chunk program either way).
 EXTRA = {"hnppo-fc": ["--task-start", "transfer-gated"]}
@@ -308,16 +308,21 @@ BAD = [
     (["--updates-per-task", "2,2"], "expected one value or 6"),
     (["--updates-per-task", "2,2,x,2,2,2"], "expected an int or 6 comma-separated ints"),
     (["--restart-start", "previous"], "set restart_every too"),
-    (["--method", "ppo", "--restart-every", "2", "--restart-start", "previous"], "ppo has none to choose"),
+    (["--method", "ppo", "--restart-every", "2", "--restart-start", "previous"], "cannot take restart_start"),
+    (["--method", "ppo", "--restart-every", "2", "--restart-source", "earlier"], "cannot take restart_source"),
+    (["--method", "ppo-finetune", "--restart-every", "2", "--restart-start", "transfer-gated"],
+     "cannot take restart_start='transfer-gated'"),
+    (["--method", "hnppo-fc", "--critic-reset"], "critic is new at every task already"),
+    (["--protocol", "fancy"], "unknown protocol 'fancy'; choose one of paper, adaptive"),
+    (["--no-schedule"], "--no-schedule is gone"),
     (["--restart-every", "2", "--restart-start", "drawn", "--task-start", "previous", "--critic-start", "reset"],
      "not 'drawn'"),
     (["--end-task-at", "0"], "end_task_at must be a training success rate in (0, 1]"),
     (["--end-task-at", "1.5"], "end_task_at must be a training success rate in (0, 1]"),
     (["--carry-budget"], "set end_task_at too"),
     (["--critic-start", "reset", "--task-start", "drawn"], "not 'drawn'"),
-    (["--method", "hnppo-fc", "--task-start", "previous", "--critic-start", "reset"], "without one"),
-    (["--method", "ppo", "--critic-start", "reset"], "--critic-start apply to the hnppo methods"),
-    (["--method", "hnppo-fresh", "--task-start", "previous", "--critic-start", "reset"], "nothing to reset"),
+    (["--method", "hnppo-fc", "--task-start", "previous", "--critic-start", "reset"], "--critic-start applies to hnppo"),
+    (["--method", "ppo", "--critic-start", "reset"], "--critic-start applies to hnppo, not ppo"),
     (["--updates-per-task", "2,2,2,2,2,0"], "--updates-per-task must be positive"),
 ]
 
@@ -325,7 +330,8 @@ BAD = [
 @pytest.mark.parametrize("extra,message", BAD)
 def test_bad_input(tmp_path, capsys, extra, message):
     out = tmp_path / "study"
-    argv = ["--method", "hnppo", "--out", str(out), "--tasks", "0,1", "--seeds", "1", "--preset", "smoke"]
+    argv = ["--method", "hnppo", "--out", str(out), "--tasks", "0,1", "--seeds", "1", "--preset", "smoke",
+            "--protocol", "paper"]
     # later flags win in argparse; put the bad one last
     with pytest.raises(SystemExit) as exc:
         run_cl.main(argv + extra)
@@ -385,8 +391,8 @@ def test_study_identity_ignores_sections_a_method_never_reads(tmp_path, capsys):
     (out / "study.json").write_text(json.dumps(old))
     with pytest.raises(SystemExit):
         run_cl._check_out(out, record("hnppo", *sched, "--restart-check", "window-best")[0], True, parser)
-    assert "differs in config.restart_check); choose another --out; a study run before the cpu preset's " \
-           "window-best stall check repeats with --restart-check last" in capsys.readouterr().err
+    assert "differs in config.protocol); choose another --out; a study run before the task protocol was one " \
+           "object repeats with --protocol paper" in capsys.readouterr().err
 
 
 def test_report_renders_tables_from_results(runs, tmp_path, capsys):
@@ -648,62 +654,6 @@ def test_presets_carry_their_hnppo_optimizer():
     assert (paper.update_rule, paper.hnet_init) == ("paper", "torch")  # the paper preset keeps the reference
     assert paper.loss == ref.loss and (paper.task_start, cpu.task_start) == ("drawn", "previous")
     assert cpu.loss == CPU.hnppo_loss and cpu.loss.ent_coef == 0.0
-
-
-def test_a_presets_hn_schedule_reaches_the_hn_methods_only(monkeypatch, capsys):
-    """presets.HNSchedule: hnppo and hnppo-fc (and its beta-0 form) take its budgets, restart and early end;
-    the generated critic's start reaches hnppo only; ppo, ppo-finetune and hnppo-fresh keep the preset's own
-    budgets and no schedule. Each flag wins over its field, --restart-every 0 drops the preset's restart
-    start and source with it, and --no-schedule drops it all."""
-    from experiments import presets
-
-    sched = presets.HNSchedule(updates_per_task=(2, 2, 4, 2, 2, 2), restart_every=1,
-                               restart_start="previous-output-reset", restart_source="reset-then-earlier",
-                               end_task_at=0.9, carry_budget=True)
-    monkeypatch.setitem(presets.PRESETS, "sched", dataclasses.replace(
-        presets.SMOKE, name="sched", hnppo_task_start="previous", hnppo_critic_start="reset", hn_schedule=sched))
-    fields = lambda c: (c.updates_per_task, c.restart_every, c.restart_start, c.restart_source, c.end_task_at,
-                        c.carry_budget)
-    scheduled = fields(sched)  # (the schedule has TrainConfig's names)
-    assert scheduled == ((2, 2, 4, 2, 2, 2), 1, "previous-output-reset", "reset-then-earlier", 0.9, True)
-    hn, fc, fc0 = (_config("--method", m, "--preset", "sched") for m in ("hnppo", "hnppo-fc", "hnppo-fc-beta0"))
-    assert fields(hn) == fields(fc) == fields(fc0) == scheduled
-    assert (hn.hnppo.critic_start, fc.hnppo.critic_start) == ("reset", "previous")
-    for m in ("ppo", "ppo-finetune", "hnppo-fresh"):
-        assert fields(_config("--method", m, "--preset", "sched")) == ((2,) * 6, 0, None, "previous", None, False), m
-    flagged = _config("--method", "hnppo", "--preset", "sched", "--restart-every", "2", "--end-task-at", "0.5",
-                      "--updates-per-task", "4", "--restart-source", "earlier", "--critic-start", "previous")
-    assert fields(flagged) == ((4,) * 6, 2, "previous-output-reset", "earlier", 0.5, True)
-    assert flagged.hnppo.critic_start == "previous"
-    off = _config("--method", "hnppo", "--preset", "sched", "--restart-every", "0")
-    assert fields(off) == ((2, 2, 4, 2, 2, 2), 0, None, "previous", 0.9, True)
-    none = _config("--method", "hnppo", "--preset", "sched", "--no-schedule")
-    assert fields(none) == ((2,) * 6, 0, None, "previous", None, False) and none.hnppo.critic_start == "reset"
-    # The cpu preset's schedule is the six-task studies' flags (docs/runs/hnppo-alternate-0-5-3s with
-    # --restart-check window-best, which its curves replay to the same decisions below; hnppo-fc-window-0-5-3s).
-    study_flags = ("--critic-start", "reset", "--task-start", "previous", "--restart-every", "6", "--restart-start",
-                   "previous-output-reset", "--restart-source", "reset-then-earlier", "--end-task-at", "0.9",
-                   "--carry-budget", "--updates-per-task", "144,144,240,192,168,168")
-    assert _config("--method", "hnppo") == _config("--method", "hnppo", "--no-schedule", *study_flags,
-                                                    "--restart-check", "window-best")
-    assert _config("--method", "hnppo").restart_check == "window-best"
-    assert _config("--method", "hnppo", "--restart-check", "last").restart_check == "last"
-    assert _config("--method", "hnppo", "--restart-every", "0").restart_check == "last"
-    assert _config("--method", "ppo-finetune").restart_check == "last"
-    assert _config("--method", "ppo").updates_per_task == (144,) * 6
-    assert fields(_config("--method", "hnppo", "--preset", "sched", "--end-task-at", "off"))[4:] == (None, False)
-    assert fields(_config("--method", "hnppo", "--preset", "sched", "--no-carry-budget"))[4:] == (0.9, False)
-    # hnppo-fc-beta0's identity compares its HN-PPO section too (its config's method is hnppo-fc)
-    ident = lambda *a: study_lib.study_identity(run_cl.config_record(
-        _config("--method", "hnppo-fc-beta0", *a), run_cl.build_parser().parse_args(
-            ["--method", "hnppo-fc-beta0", "--out", "x", *a])))
-    assert ident() != ident("--lr", "0.002") and ident() == ident()
-    with pytest.raises(SystemExit):
-        _config("--method", "hnppo", "--end-task-at", "soon")
-    assert "a success rate or 'off'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # a restart start without a restart, given by hand
-        _config("--method", "hnppo", "--preset", "sched", "--no-schedule", "--restart-start", "previous")
-    assert "set restart_every too" in capsys.readouterr().err
 
 
 def test_partial_results_of_a_finished_study_equal_its_results(runs, tmp_path, capsys):
@@ -1192,7 +1142,7 @@ def test_stall_restart_begins_a_stalled_seed_again_and_is_inert_when_nothing_sta
     never = tmp_path / "never"
     _run(never, "hnppo", "--restart-every", "1", "--restart-below", "0")
     never = _load(never)
-    assert never["config"]["restart_every"] == 1 and never["restarts"] == [[[], []], [[], []]]
+    assert never["config"]["protocol"]["restart_every"] == 1 and never["restarts"] == [[[], []], [[], []]]
     for k in ("accuracy_matrix", "curves", "metrics", "env_steps"):
         assert never[k] == plain[k], k
     always = tmp_path / "always"
@@ -1233,7 +1183,7 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
     _run(plain, "hnppo", *restart)
     _run(alternating, "hnppo", *restart, "--restart-source", "reset-then-earlier")
     plain, alternating = _load(plain), _load(alternating)
-    assert alternating["config"]["restart_source"] == "reset-then-earlier"
+    assert alternating["config"]["protocol"]["restart_source"] == "reset-then-earlier"
     assert alternating["restarts"] == plain["restarts"] == [[[1], [1]], [[1], [1]], [[1, 2], [1, 2]]]
     assert alternating["curves"][:2] == plain["curves"][:2]
     for s in range(2):
@@ -1248,15 +1198,15 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
         [alternating["curves"][2]["reward"][s][1] for s in range(2)], rel=1e-6)
     cfg = _config("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
                   "--restart-start", "previous-output-reset", "--restart-source", "reset-then-earlier")
-    plans = [train.restart_plan(cfg, p, k) for p, k in ((0, 1), (0, 2), (1, 1), (1, 2), (2, 1), (2, 2), (2, 3),
+    plans = [cfg.protocol.restart_plan(cfg.task_start, p, k) for p, k in ((0, 1), (0, 2), (1, 1), (1, 2), (2, 1), (2, 2), (2, 3),
                                                         (4, 1), (4, 2), (4, 5))]
     reset, kept = "previous-output-reset", "previous"
     assert plans == [(reset, None), (reset, None), (reset, None), (kept, 0), (reset, None), (kept, 0), (kept, 1),
                      (reset, None), (kept, 2), (kept, 3)]
-    assert train.restart_source_slot(cfg, 4, 2) == 2
-    for argv, message in ((("--method", "hnppo", "--no-schedule", "--restart-every", "2", "--task-start", "previous",
+    assert cfg.protocol.restart_plan(cfg.task_start, 4, 2)[1] == 2
+    for argv, message in ((("--method", "hnppo", "--protocol", "paper", "--restart-every", "2", "--task-start", "previous",
                             "--restart-source", "reset-then-earlier"), "other than the task start"),
-                          (("--method", "hnppo", "--no-schedule", "--critic-start", "previous", "--restart-every", "2",
+                          (("--method", "hnppo", "--protocol", "paper", "--restart-every", "2",
                             "--task-start", "drawn", "--restart-start", "previous", "--restart-source",
                             "reset-then-earlier"), "cannot be 'drawn'")):
         with pytest.raises(SystemExit):
@@ -1276,22 +1226,25 @@ def test_restart_source_earlier_restarts_from_an_older_network(runs, tmp_path, c
     _run(plain, "hnppo", *restart)
     _run(earlier, "hnppo", *restart, "--restart-source", "earlier")
     plain, earlier = _load(plain), _load(earlier)
-    assert earlier["config"]["restart_source"] == "earlier" and earlier["restarts"] == plain["restarts"]
+    assert earlier["config"]["protocol"]["restart_source"] == "earlier" and earlier["restarts"] == plain["restarts"]
     assert earlier["curves"][:2] == plain["curves"][:2]
     for s in range(2):
         assert earlier["curves"][2]["reward"][s][0] == plain["curves"][2]["reward"][s][0]
     assert any(earlier["curves"][2]["reward"][s][1] != plain["curves"][2]["reward"][s][1] for s in range(2))
     cfg = _config("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
                   "--restart-source", "earlier")
-    assert [train.restart_source_slot(cfg, p, k) for p, k in ((0, 1), (1, 1), (2, 1), (2, 2), (4, 1), (4, 4))] == \
-        [None, 0, 0, 1, 2, 3]
-    assert train.restart_source_slot(dataclasses.replace(cfg, restart_source="previous"), 4, 1) is None
-    assert set(train.RESTART_SOURCES) == {"previous", "earlier", "reset-then-earlier"}
-    for argv, message in ((("--method", "hnppo", "--no-schedule", "--task-start", "previous", "--restart-source",
+    from hnppo_jax.protocol import RESTART_SOURCES
+
+    assert [cfg.protocol.restart_plan(cfg.task_start, p, k)[1] for p, k in ((0, 1), (1, 1), (2, 1), (2, 2), (4, 1),
+                                                                             (4, 4))] == [None, 0, 0, 1, 2, 3]
+    previous = dataclasses.replace(cfg.protocol, restart_source="previous")
+    assert previous.restart_plan(cfg.task_start, 4, 1)[1] is None
+    assert set(RESTART_SOURCES) == {"previous", "earlier", "reset-then-earlier"}
+    for argv, message in ((("--method", "hnppo", "--protocol", "paper", "--task-start", "previous", "--restart-source",
                             "earlier"), "set restart_every too"),
-                          (("--method", "ppo-finetune", "--restart-every", "2", "--restart-source", "earlier"),
-                           "starts from none"),
-                          (("--method", "hnppo", "--no-schedule", "--critic-start", "previous", "--restart-every", "2",
+                          (("--method", "ppo", "--restart-every", "2", "--restart-source", "earlier"),
+                           "cannot take restart_source"),
+                          (("--method", "hnppo", "--protocol", "paper", "--restart-every", "2",
                             "--task-start", "drawn", "--restart-source", "earlier"), "not 'drawn'")):
         with pytest.raises(SystemExit):
             _config(*argv)
@@ -1394,7 +1347,8 @@ def test_early_end_passes_the_unspent_budget_on(runs, monkeypatch, tmp_path):
     study_lib.run_study(config, tasks, seeds, out, stop_after_task=1)
     resumed = study_lib.run_study(config, tasks, seeds, out, resume=True)
     assert _numbers(resumed) == _numbers(got)  # the carried chunks are read back from the record
-    kept = study_lib.run_study(dataclasses.replace(config, carry_budget=False), tasks, seeds)
+    kept = study_lib.run_study(dataclasses.replace(config, protocol=dataclasses.replace(config.protocol,
+                                                                                    carry_budget=False)), tasks, seeds)
     assert [c["budget"] for c in kept["task_chunks"]] == [2, 4, 2] and kept["env_steps"] == 4 * 64
     assert kept["curves"][:2] == got["curves"][:2]  # the same first chunks, then the same ends
     solved["seeds"] = (1.0, 0.4)
@@ -1422,9 +1376,12 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
     restart_below; 'last' reads the window's last chunk alone. Both check only at the window's end, and the
     branch's replay of a recorded curve decides as the study loop does."""
     from hnppo_jax import branch
-    from hnppo_jax.train import TrainConfig, stalled_seeds
+    from hnppo_jax.protocol import TaskProtocol
+    from hnppo_jax.train import TrainConfig
 
-    last, best = (TrainConfig(method="hnppo", restart_every=3, restart_check=k) for k in ("last", "window-best"))
+    last, best = (TrainConfig(method="hnppo", protocol=TaskProtocol(restart_every=3, restart_check=k))
+                  for k in ("last", "window-best"))
+    stalled_seeds = lambda c, *a: c.protocol.stalled_seeds(*a)  # noqa: E731
     # seed 0 found something mid-window then dropped (the hnppo-fc-sched seed 31415 case); seed 1 never did;
     # seed 2 stalled in window 1 and found it early in window 2 only
     curves = [[0.0, 0.0, 0.0, 0.02, 0.04, 0.001], [0.0] * 6, [0.0, 0.0, 0.0, 0.3, 0.0, 0.0]]
@@ -1447,14 +1404,14 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
     progress["restarts"] = [[[3], [3, 6], [3]]]
     assert branch.replay_schedule(seven(best), [0], progress, 0)[1] == [[[3], [3, 6], [3]]]
     with pytest.raises(ValueError, match="restart_check must be one of"):
-        TrainConfig(method="hnppo", restart_every=3, restart_check="best")
+        TaskProtocol(restart_every=3, restart_check="best")
 
 
 @pytest.mark.parametrize("method, folder", [("hnppo", "hnppo-alternate-0-5-3s"), ("hnppo-fc", "hnppo-fc-window-0-5-3s")])
-def test_the_cpu_presets_schedule_decides_as_the_committed_studies_did(method, folder):
-    """The README's cpu-preset studies are what the preset's command gives (on the machine that ran them):
-    its schedule, replayed on each committed study's training curves, ends every task and restarts every
-    seed after the recorded chunks, each restart begun with the recorded start and network."""
+def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder):
+    """The committed adaptive studies are what the main command gives (on the machine that ran them): the
+    adaptive protocol, replayed on each committed study's training curves, ends every task and restarts
+    every seed after the recorded chunks, each restart begun with the recorded start and network."""
     from pathlib import Path
 
     from hnppo_jax import branch
@@ -1462,6 +1419,7 @@ def test_the_cpu_presets_schedule_decides_as_the_committed_studies_did(method, f
     run = Path(__file__).resolve().parent.parent / "docs" / "runs" / folder
     recorded = json.loads((run / "results.json").read_text())
     config = _config("--method", method)
+    assert config.protocol.name == "adaptive"
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
@@ -1474,13 +1432,15 @@ def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
     """A restart after chunk 6 is attempt 2 at restart_every 3 and attempt 1 at 6 (other keys): a branch
     across that is refused; across an earlier/previous source that picks the same network it is not."""
     from hnppo_jax import branch
+    from hnppo_jax.protocol import TaskProtocol
     from hnppo_jax.train import TrainConfig
 
     progress = {"restarts": [[[6], []], [[], []], [[6], []]]}
-    every3, every6 = (TrainConfig(method="hnppo", restart_every=k) for k in (3, 6))
+    every3, every6 = (TrainConfig(method="hnppo", protocol=TaskProtocol(restart_every=k)) for k in (3, 6))
     assert branch._fired_restarts_start(every3, progress, 0) != branch._fired_restarts_start(every6, progress, 0)
     hn = dataclasses.replace(every6.hnppo, task_start="previous")
-    previous, earlier = (dataclasses.replace(every6, hnppo=hn, restart_source=s) for s in ("previous", "earlier"))
+    previous, earlier = (dataclasses.replace(every6, hnppo=hn, protocol=dataclasses.replace(every6.protocol, restart_source=s))
+                         for s in ("previous", "earlier"))
     # position 0 has no earlier network: the same either way; position 2, attempt 1: task 1's vs task 0's
     assert branch._fired_restarts_start(previous, progress, 1) == branch._fired_restarts_start(earlier, progress, 1)
     assert branch._fired_restarts_start(previous, progress, 2) != branch._fired_restarts_start(earlier, progress, 2)
@@ -1493,7 +1453,8 @@ def test_compare_runs_each_method_as_run_cl_does_then_reports_and_resumes(runs, 
     from experiments import compare
 
     _, outs = runs
-    argv = ["--methods", "ppo,hnppo", "--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--quiet"]
+    argv = ["--methods", "ppo,hnppo", "--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--protocol", "paper",
+            "--quiet"]
     out = tmp_path / "cmp"
     got = compare.main([*argv, "--out", str(out)])
     for m in ("ppo", "hnppo"):

@@ -1,0 +1,216 @@
+"""The task protocol (hnppo_jax.protocol): named entries, what each method takes of them, the CLI's refusals,
+legacy records, and the stored-network reference (ppo-stored) against hnppo-fc."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import run_cl
+from hnppo_jax import protocol as protocol_lib
+from hnppo_jax.protocol import ADAPTIVE, PAPER, TaskProtocol
+
+RUNS = Path(__file__).resolve().parent.parent / "docs" / "runs"
+
+
+def _config(*argv):
+    parser = run_cl.build_parser()
+    return run_cl.build_config(parser.parse_args(["--out", "x", *argv]), parser)
+
+
+def test_named_protocols_are_frozen():
+    """A named protocol's meaning never changes (a changed one gets a new name): the entries as defined."""
+    assert dataclasses.asdict(PAPER) == {
+        "name": "paper", "budget_scale": None, "end_task_at": None, "carry_budget": False, "restart_every": 0,
+        "restart_below": 0.01, "restart_check": "last", "restart_start": None, "restart_source": "previous",
+        "critic_reset": False}
+    assert dataclasses.asdict(ADAPTIVE) == {
+        "name": "adaptive", "budget_scale": (1.0, 1.0, 5 / 3, 4 / 3, 7 / 6, 7 / 6), "end_task_at": 0.9,
+        "carry_budget": True, "restart_every": 6, "restart_below": 0.01, "restart_check": "window-best",
+        "restart_start": "previous-output-reset", "restart_source": "reset-then-earlier", "critic_reset": True}
+    assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive"}
+    # the cpu preset's budgets, and the smoke preset's, rounded to whole chunks
+    assert ADAPTIVE.budgets((144,) * 6, 12) == (144, 144, 240, 192, 168, 168)
+    assert ADAPTIVE.budgets((2,) * 6, 1) == (2, 2, 3, 3, 2, 2)
+    assert PAPER.budgets((144,) * 6, 12) == (144,) * 6
+    with pytest.raises(ValueError, match="unknown protocol 'x'; choose one of paper, adaptive"):
+        protocol_lib.named("x")
+
+
+BAD_PROTOCOLS = [
+    (dict(restart_check="window-best"), "set restart_every too"),
+    (dict(restart_source="earlier"), "set restart_every too"),
+    (dict(carry_budget=True), "set end_task_at too"),
+    (dict(end_task_at=0.0), "end_task_at must be a training success rate in (0, 1]"),
+    (dict(restart_below=2.0), "restart_below must be a training success rate in [0, 1]"),
+    (dict(budget_scale=(1.0, 2.0)), "budget_scale needs 6 positive factors"),
+    (dict(budget_scale=(1.0,) * 5 + (0.0,)), "budget_scale needs 6 positive factors"),
+    (dict(restart_every=-1), "restart_every must be an int >= 0"),
+    (dict(critic_reset=1), "critic_reset must be a bool"),
+]
+
+
+@pytest.mark.parametrize("fields, message", BAD_PROTOCOLS)
+def test_a_protocol_refuses_bad_fields(fields, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[").replace("]", r"\]")):
+        TaskProtocol(name="custom", **fields)
+
+
+def test_a_protocol_reaches_every_method():
+    """The default protocol (adaptive) gives every method the same budgets, early end and stall restart;
+    what a method cannot take (a restart start and source for a new agent per task, a critic reset where
+    the critic is new anyway) is dropped from the named entry. --protocol paper gives every method the
+    preset's fixed budgets and no schedule. An override makes it ``custom`` unless it equals a named one."""
+    budgets = (144, 144, 240, 192, 168, 168)
+    for method in run_cl.METHOD_CHOICES:
+        c = _config("--method", method)
+        p = c.protocol
+        assert p.name == "adaptive" and c.updates_per_task == budgets, method
+        assert (p.end_task_at, p.carry_budget, p.restart_every, p.restart_check) == (0.9, True, 6, "window-best")
+        fresh = method in ("ppo", "hnppo-fresh")
+        assert (p.restart_start, p.restart_source) == ((None, "previous") if fresh else
+                                                       ("previous-output-reset", "reset-then-earlier")), method
+        assert p.critic_reset == (method in ("hnppo", "ppo-finetune")), method
+        paper = _config("--method", method, "--protocol", "paper")
+        assert paper.protocol == PAPER and paper.updates_per_task == (144,) * 6, method
+    assert _config("--method", "hnppo").hnppo.critic_start == "reset"
+    assert _config("--method", "hnppo", "--protocol", "paper").hnppo.critic_start == "previous"
+    assert _config("--method", "hnppo", "--restart-check", "last").protocol.name == "custom"
+    assert _config("--method", "hnppo", "--restart-check", "window-best").protocol.name == "adaptive"
+    assert _config("--method", "hnppo", "--protocol", "paper", "--critic-reset").protocol.name == "custom"
+    off = _config("--method", "hnppo", "--restart-every", "0").protocol
+    assert (off.restart_start, off.restart_source, off.restart_check, off.end_task_at) == (None, "previous", "last", 0.9)
+    none = _config("--method", "hnppo", "--end-task-at", "off").protocol
+    assert (none.end_task_at, none.carry_budget) == (None, False)
+    # --updates-per-task sets the preset's budgets, which the protocol scales (2 chunks of 12: 2, 2, 3, 3, 2, 2)
+    assert _config("--method", "ppo", "--updates-per-task", "24").updates_per_task == (24, 24, 36, 36, 24, 24)
+    # the chunk program never reads the protocol: studies under either share it
+    assert (_config("--method", "ppo-finetune").program_key()
+            == _config("--method", "ppo-finetune", "--protocol", "paper").program_key())
+
+
+def test_committed_studies_name_the_protocol_they_ran():
+    """A study recorded before the protocol was one object is read with its schedule moved into one and
+    named by what it ran: the fixed-budget baselines 'paper', the window-best HN studies 'adaptive', the
+    older HN studies (their stall check read the window's last chunk) 'custom'."""
+    from hnppo_jax.study import config_from_study
+
+    want = {"ppo-144-0-5-3s": "paper", "ppo-finetune-0-5-3s": "paper", "hnppo-fresh-0-5-3s": "paper",
+            "hnppo-0-5-3s": "paper", "hnppo-fc-0-5-3s": "paper", "hnppo-fc-window-0-5-3s": "adaptive",
+            "hnppo-fc-beta0-0-5-3s": "adaptive", "hnppo-alternate-0-5-3s": "custom",
+            "hnppo-critic-0-5-3s": "custom"}
+    for folder, name in want.items():
+        config = config_from_study(json.loads((RUNS / folder / "study.json").read_text()))
+        assert config.protocol.name == name, folder
+    alternate = config_from_study(json.loads((RUNS / "hnppo-alternate-0-5-3s" / "study.json").read_text()))
+    assert dataclasses.replace(alternate.protocol, name="adaptive", restart_check="window-best") == ADAPTIVE
+    # the same configs as today's commands give
+    from hnppo_jax.study import study_identity
+
+    for folder, argv in (("hnppo-fc-window-0-5-3s", ["--method", "hnppo-fc"]),
+                         ("ppo-144-0-5-3s", ["--method", "ppo", "--protocol", "paper"]),
+                         ("hnppo-0-5-3s", ["--method", "hnppo", "--protocol", "paper"])):
+        recorded = json.loads((RUNS / folder / "study.json").read_text())
+        parser = run_cl.build_parser()
+        args = parser.parse_args([*argv, "--tasks", "0-5", "--seeds", "1,27182,31415", "--out", "x"])
+        assert study_identity(run_cl.config_record(run_cl.build_config(args, parser), args)) == study_identity(recorded)
+
+
+def _record(tmp_path, *argv):
+    parser = run_cl.build_parser()
+    args = parser.parse_args(["--method", "ppo", "--out", str(tmp_path / "study"), "--tasks", "0,1", "--seeds", "1",
+                              "--preset", "smoke", *argv])
+    return run_cl.config_record(run_cl.build_config(args, parser), args)
+
+
+def test_a_study_resumes_with_the_protocol_it_ran(tmp_path, capsys):
+    """--resume without --protocol takes the recorded one; with another protocol it is refused in one line
+    before anything is compiled or written."""
+    out = tmp_path / "study"
+    out.mkdir()
+    record = _record(tmp_path, "--protocol", "paper")
+    assert record["protocol"] == "paper" and record["config"]["protocol"]["name"] == "paper"
+    (out / "study.json").write_text(json.dumps(record))
+    before = (out / "study.json").read_text()
+    assert _record(tmp_path, "--resume")["config"] == record["config"]  # the recorded protocol
+    argv = ["--method", "ppo", "--out", str(out), "--tasks", "0,1", "--seeds", "1", "--preset", "smoke", "--resume"]
+    with pytest.raises(SystemExit) as exc:
+        run_cl.main([*argv, "--protocol", "adaptive"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "ran protocol 'paper', not 'adaptive': resume it with --resume and no --protocol" in err
+    assert (out / "study.json").read_text() == before and sorted(p.name for p in out.iterdir()) == ["study.json"]
+
+
+def test_finetune_begin_stores_each_network_and_starts_from_the_one_asked_for():
+    """The fine-tuning agent keeps the network each task ended with; a start reads the previous copy or an
+    earlier one (source), resets the actor's output layer (hidden layers kept) or shrinks the actor toward a
+    fresh draw, and with fresh_critic draws a new critic; the first slot keeps the initial network. Under
+    the paper protocol (previous, no critic reset) it is PPO-finetuning's old task start exactly."""
+    import jax
+    import jax.numpy as jnp
+
+    from hnppo_jax.ppo_agent import (PPOAgentConfig, finetune_begin, finetune_params, ppo_agent_init,
+                                     ppo_agent_reset_optimizer)
+
+    pc = PPOAgentConfig()
+    s0 = ppo_agent_init(jax.random.PRNGKey(0), pc, stored_slots=4)
+    leaves = lambda t: jax.tree_util.tree_leaves(t)  # noqa: E731
+    same = lambda a, b: all(bool(jnp.array_equal(x, y)) for x, y in zip(leaves(a), leaves(b)))  # noqa: E731
+    key = jax.random.PRNGKey(1)
+    first = finetune_begin(s0, 0, key, pc, start="previous-output-reset", fresh_critic=True)
+    assert same(first.actor, s0.actor) and same(first.critic, s0.critic) and int(first.position) == 0
+    # paper protocol: the old start (keep the networks, restart Adam)
+    plain = finetune_begin(s0, 1, key, pc)
+    old = ppo_agent_reset_optimizer(s0, pc)
+    assert same((plain.actor, plain.critic, plain.opt_state), (old.actor, old.critic, old.opt_state))
+    assert same(jax.tree_util.tree_map(lambda x: x[0], plain.stored_actor), s0.actor)
+    # a trained network for task 1, then task 2 begins
+    moved = plain.replace(actor=jax.tree_util.tree_map(lambda x: x + 1.0, plain.actor))
+    reset = finetune_begin(moved, 2, key, pc, start="previous-output-reset", fresh_critic=True)
+    assert same(jax.tree_util.tree_map(lambda x: x[1], reset.stored_actor), moved.actor)
+    assert same(reset.actor["hidden_0"], moved.actor["hidden_0"])
+    assert not same(reset.actor["mean"], moved.actor["mean"]) and not same(reset.critic, moved.critic)
+    assert bool(jnp.all(reset.actor["log_std"] == 0.0))  # PPO's init
+    earlier = finetune_begin(moved, 2, key, pc, source=0)
+    assert same(earlier.actor, s0.actor) and same(earlier.critic, s0.critic)
+    shrunk = finetune_begin(moved, 2, key, pc, start="previous-shrink-perturb", start_keep=1.0)
+    assert all(bool(jnp.allclose(x, y)) for x, y in zip(leaves(shrunk.actor), leaves(moved.actor)))
+    # scoring: an earlier slot reads its copy, the current and later slots the current network
+    assert same(finetune_params(reset, 0)[0], s0.actor) and same(finetune_params(reset, 1)[0], moved.actor)
+    assert same(finetune_params(reset, 2)[0], reset.actor) and same(finetune_params(reset, 5)[0], reset.actor)
+    with pytest.raises(ValueError, match="unknown start"):
+        finetune_begin(moved, 2, key, pc, start="drawn")
+
+
+def test_ppo_stored_is_hnppo_fc_up_to_rounding():
+    """ppo-stored (fine-tuning, a copy per task, its keys laid out as hnppo-fc's) and hnppo-fc under the
+    output rule with PPO's optimizer settings are one computation: on a smoke study whose every chunk ends
+    in a stall restart (restart 1 the output reset, restart 2 task 0's network kept) their rewards, R,
+    door angles and distances agree to float rounding. Where they differ by construction: hnppo-fc clips
+    by ``max_norm / (norm + 1e-6)`` (PyTorch's), PPO by ``max_norm / norm``; the head solve realizes each
+    step and holds each earlier network up to its relative ridge (1e-6) and float32 rounding."""
+    from door_mjx.env import EnvConfig
+    from hnppo_jax import study
+    from hnppo_jax.hnppo import HNPPOConfig
+    from hnppo_jax.ppo_agent import PPO_BASELINE_LOSS
+    from hnppo_jax.train import TrainConfig
+
+    proto = TaskProtocol(name="custom", restart_every=1, restart_below=1.0, restart_start="previous-output-reset",
+                         restart_source="reset-then-earlier")
+    hn = HNPPOConfig(adam_flavor="torch", lr=1e-3, max_grad_norm=0.5, beta=5.0, critic_lr=1e-3, hnet_init="bias",
+                     update_rule="output", task_start="previous", loss=PPO_BASELINE_LOSS)
+    base = dict(env=EnvConfig(episode_length=16, backend="mujoco"), hnppo=hn, num_envs=4, rollout_steps=16,
+                updates_per_task=(3,) * 6, epochs=1, minibatches=2, eval_every=1, eval_worlds=2, protocol=proto)
+    fc, stored = (study.run_study(TrainConfig(method=m, **base), (0, 1, 2), (1, 2)) for m in ("hnppo-fc", "ppo-stored"))
+    assert fc["restarts"] == stored["restarts"] == [[[1, 2], [1, 2]]] * 3
+    for key in ("accuracy_matrix", "door_angle_matrix", "distance_matrix"):
+        np.testing.assert_allclose(stored[key], fc[key], rtol=1e-4, atol=1e-5, err_msg=key)
+    reward = lambda r: np.array([c["reward"] for c in r["curves"]])  # noqa: E731
+    np.testing.assert_allclose(reward(stored), reward(fc), rtol=1e-4, atol=1e-5)
+    assert np.abs(reward(fc)).max() > 0.01  # the rewards compared are not all zero
+    # the R readings: each earlier task with its own network, as hnppo-fc's min(i, j) embedding
+    plain = study.run_study(TrainConfig(method="ppo-finetune", **base), (0, 1, 2), (1, 2))
+    assert plain["restarts"] == stored["restarts"]
