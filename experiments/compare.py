@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.presets import HELD_OUT_SEEDS, TUNING_SEEDS
+from experiments.seeds import HELD_OUT_SEEDS, TUNING_SEEDS
 
 # The paper's six (the two PPO baselines, HN-PPO without transfer, HN-PPO with its generated critic, with a
 # fresh critic, and that one without the regularizer) and the stored-network reference (ppo-stored).

@@ -8,7 +8,7 @@ restarts (``results.json["restarts"]``), the chunks between two restarts. An att
 chunk (counted from the attempt's own start) whose held-out success reaches ``--level``; one found at its
 first chunk is counted as a *transfer* (the start already opened the door) and left out of the hazard. The
 hazard of a window of ``--window`` chunks is the fraction of the attempts not found before it, and long
-enough to reach it, that are found inside it. Why: the stall restart (``TrainConfig.restart_every``) pays
+enough to reach it, that are found inside it. Why: the stall restart (the protocol's ``restart_every``) pays
 only if an attempt that has not found the door by mid-task finds it less often afterwards than a new
 attempt does in its first chunks.
 

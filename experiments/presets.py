@@ -34,6 +34,10 @@ class Preset:
     hnppo_task_start: str | None = None
     # HN-PPO's loss (None: the paper's, hnppo.HNPPO_LOSS): a hnppo.ppo.PPOLossConfig
     hnppo_loss: object | None = None
+    # The task protocol run_cl takes when --protocol is not given (hnppo_jax.protocol.PROTOCOLS). A preset
+    # whose HN-PPO starts a task at a drawn embedding (the reference's) has no earlier network to restart
+    # from, so it defaults to the paper's protocol.
+    protocol: str = "paper"
     doc: str = ""
 
 
@@ -55,7 +59,7 @@ CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6
              epochs=4, minibatches=16, eval_every=12, eval_worlds=100,
              hnppo_adam_flavor="torch", hnppo_lr=1e-3, hnppo_max_grad_norm=0.5, hnppo_beta=5.0,
              hnppo_critic_lr=1e-3, hnppo_hnet_init="bias", hnppo_update_rule="output",
-             hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS,
+             hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS, protocol="adaptive",
              doc="HN-PPO with the output update rule, the bias init and the previous-task start (PPO's Adam, lr "
                  "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3); throughput: "
                  "python -m experiments.bench_train (docs/BENCHMARKS.md).")
@@ -65,10 +69,5 @@ SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6,
                eval_every=1, eval_worlds=2, episode_length=16)
 
 PRESETS = {p.name: p for p in (PAPER, CPU, SMOKE)}
-
-# The seeds every tuning run used (the paper's three) and the held-out seeds no tuning run used: a result is
-# reported on the held-out ones (docs/DECISIONS.md, "Tuning and held-out seeds").
-TUNING_SEEDS = (1, 27182, 31415)
-HELD_OUT_SEEDS = (100, 200, 300)
 
 CPU_COST = CPU.doc

@@ -10,7 +10,7 @@ with ``--task-start`` (``drawn``: the study's own start; ``previous``: the previ
 ``hnppo.HNPPOConfig.task_start``) and trains ``--chunks`` evaluation periods with the study's settings,
 printing each period's held-out success per seed and, at the end, the earlier tasks' success (held or not).
 ``--attempts``: the task's keys (0: the study's own; K > 0: those of stall restart K,
-``TrainConfig.restart_every``), each attempt trained from the same checkpoint and start, so one probe tells
+the protocol's ``restart_every``), each attempt trained from the same checkpoint and start, so one probe tells
 whether another draw of the rollouts' noise, not another start, finds what the first draw missed.
 ``--task T``: train task T at position K + 1 instead of the study's next task (with the ``previous`` start,
 T from task K's network: e.g. a lever door from an earlier pull door than the study's previous one).

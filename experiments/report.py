@@ -299,19 +299,156 @@ def wall_time_line(runs: list[dict]) -> list[str]:
             f"({parts} min; each study's results.json `wall_time_s`)."]
 
 
+def run_protocol(r: dict) -> str:
+    """The task protocol a run ran (its config's, or for a record from before the protocol was one object,
+    the one :func:`hnppo_jax.protocol.from_legacy` names)."""
+    cfg = r.get("config") or {}
+    if isinstance(cfg.get("protocol"), dict):
+        return cfg["protocol"].get("name", "custom")
+    if not cfg:
+        return "?"
+    from hnppo_jax.protocol import from_legacy
+
+    return from_legacy(cfg)["protocol"]["name"]
+
+
+def _group(r: dict) -> tuple[str, str]:
+    from experiments.seeds import seed_group
+
+    return run_protocol(r), seed_group(r["seeds"])
+
+
+def _interval(r: dict, key: str, reading: str = "metrics") -> dict:
+    from hnppo_jax.metrics import interval_estimates
+
+    return interval_estimates([d[key] for d in r[reading]["per_seed"]])
+
+
+def _iqm_cell(est: dict) -> str:
+    return f"{est['iqm']:.3f} [{est['low']:.3f}, {est['high']:.3f}]"
+
+
+def _stored_reading(r: dict) -> str:
+    """The reading of R a method's row is scored with in the protocol table: the recorded one."""
+    return "metrics"
+
+
+def protocol_tables(runs: list[dict]) -> list[str]:
+    """The six-task runs by (protocol, seed group): per method, A and REM as the interquartile mean with its
+    95% stratified-bootstrap interval (rliable) and as mean +- SEM, the after-training success, and what
+    the method keeps after training. One table per group, the groups side by side in one overview."""
+    from hnppo_jax.footprint import exact_text, growth_text, human_bytes, kept_after_training
+
+    six = [r for r in runs if len(r["tasks"]) == 6]
+    if not six:
+        return []
+    groups: dict[tuple[str, str], dict[str, dict]] = {}
+    for r in six:
+        g = groups.setdefault(_group(r), {})
+        if r["label"] not in g or len(r["seeds"]) > len(g[r["label"]]["seeds"]):
+            g[r["label"]] = r
+    order = sorted(groups, key=lambda g: ({"paper": 0, "adaptive": 1}.get(g[0], 2), {"tuning": 0, "held-out": 1}
+                                          .get(g[1], 2)))
+    labels = [m for m in ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
+              if any(m in groups[g] for g in order)]
+    labels += sorted({r["label"] for g in order for r in groups[g].values()} - set(labels))
+    lines = ["", "## One protocol for every method: A and REM by protocol and seeds", "",
+             "Each cell: the interquartile mean over seeds with its 95% stratified-bootstrap interval (rliable; "
+             "with three seeds the IQM is the mean, and the interval spans the seeds' spread). Tuning seeds "
+             "are those every tuning run used; held-out seeds were used by none.", "",
+             "| method | " + " | ".join(f"{p}, {s} seeds: A | REM" for p, s in order) + " |",
+             "|---|" + "---|---|" * len(order)]
+    for m in labels:
+        cells = []
+        for g in order:
+            r = groups[g].get(m)
+            cells += ([_iqm_cell(_interval(r, "accuracy")), _iqm_cell(_interval(r, "remembering"))] if r else ["", ""])
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    for p, sg in order:
+        lines += ["", f"### Protocol `{p}`, {sg} seeds", "",
+                  "| method | run | seeds | A: IQM [95% CI] | A: mean +- SEM | REM: IQM [95% CI] | REM: mean +- SEM | "
+                  "after-training success | kept after training (N = 6) | growth | exact for |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for m in labels:
+            r = groups[(p, sg)].get(m)
+            if r is None:
+                continue
+            a, rem = _interval(r, "accuracy"), _interval(r, "remembering")
+            after, after_sem = _after_training(r)
+            kept = kept_after_training(r["config"], 6) if r.get("config") else None
+            mem = (f"{kept['numbers']:,} ({human_bytes(kept['bytes'])})", growth_text(kept["per_task"]),
+                   exact_text(kept["exact_up_to"])) if kept else ("", "", "")
+            lines.append(f"| {m} | `{r['folder']}` | {','.join(map(str, r['seeds']))} | {_iqm_cell(a)} | "
+                         f"{a['mean']:.3f} +- {a['sem']:.3f} | {_iqm_cell(rem)} | {rem['mean']:.3f} +- {rem['sem']:.3f} | "
+                         f"{after:.3f} +- {after_sem:.3f} | {mem[0]} | {mem[1]} | {mem[2]} |")
+    return lines
+
+
+def hypernetwork_over_storage(runs: list[dict], level: float = 0.9) -> list[str]:
+    """What each HN method adds over the stored-network reference (ppo-stored) run under the same protocol
+    on the same seeds: A, REM, policy steps to ``level`` per task (mean over the seeds that reached it) and
+    the numbers kept after training."""
+    import numpy as np
+
+    from hnppo_jax.footprint import human_bytes, kept_after_training
+
+    six = [r for r in runs if len(r["tasks"]) == 6]
+    refs = [r for r in six if r["label"] == "ppo-stored"]
+    rows = []
+    for ref in refs:
+        for r in six:
+            if r["label"] in ("hnppo", "hnppo-fc") and _group(r) == _group(ref) and r["seeds"] == ref["seeds"]:
+                rows.append((r, ref))
+    if not rows:
+        return []
+    lines = ["", "## What the hypernetwork adds over a stored network per task", "",
+             "Each HN method against `ppo-stored` (fine-tuning that keeps each task's network and scores each task "
+             "with it) under the same protocol on the same seeds. Steps: millions of policy steps into each task "
+             f"to an evaluation success >= {level}, mean over the seeds that reached it (how many did).", "",
+             "| method | against | protocol, seeds | A (HN - stored) | REM (HN - stored) | steps to "
+             f"{level} per task, HN | same, stored | kept after training, HN / stored |", "|---|---|---|---|---|---|---|---|"]
+
+    def steps(r):
+        out = []
+        for c in r["curves"]:
+            hits = [h for h in steps_to_level(c, level) if h is not None]
+            out.append(f"{np.mean(hits) / 1e6:.2f} ({len(hits)}/{len(c['success'])})" if hits else
+                       f"- (0/{len(c['success'])})")
+        return " / ".join(out)
+
+    for r, ref in rows:
+        a, b = r["metrics"]["mean"], ref["metrics"]["mean"]
+        ka, kb = kept_after_training(r["config"], 6), kept_after_training(ref["config"], 6)
+        p, sg = _group(r)
+        lines.append(f"| {r['label']} `{r['folder']}` | `{ref['folder']}` | {p}, {sg} | "
+                     f"{a['accuracy']:.3f} - {b['accuracy']:.3f} = {a['accuracy'] - b['accuracy']:+.3f} | "
+                     f"{a['remembering']:.3f} - {b['remembering']:.3f} = {a['remembering'] - b['remembering']:+.3f} | "
+                     f"{steps(r)} | {steps(ref)} | {human_bytes(ka['bytes'])} / {human_bytes(kb['bytes'])} "
+                     f"({ka['numbers'] / kb['numbers']:.0f}x) |")
+    return lines
+
+
 def _fmt(x, digits=2):
     return "" if x is None else f"{x:.{digits}f}"
 
 
-def render(runs: list[dict], title: str = "Results", notes: str | None = None, command: str | None = None) -> str:
+def render(runs: list[dict], title: str = "Results", notes: str | None = None, command: str | None = None,
+           images: list[tuple[str, str]] | None = None) -> str:
+    """The page. ``images``: ``(caption, relative path)`` pairs embedded after the run list."""
+    from experiments.seeds import seed_group
+
     command = command or "python -m experiments.report " + " ".join(r["folder"] for r in runs)
     lines = [f"# {title}", "", f"Generated by `{command}` from the runs' results.json files.", "", "## Runs", "",
-             "| run | method | tasks | seeds | preset | optimizer | env steps (per seed) | wall time |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| run | method | protocol | tasks | seeds | preset | optimizer | env steps (per seed) | wall time |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
-        lines.append(f"| `{r['folder']}` | {r['label']} | {','.join(map(str, r['tasks']))} | "
-                     f"{','.join(map(str, r['seeds']))} | {r.get('preset', '')} | {optimizer_summary(r)} | "
-                     f"{r['env_steps']:,} | {r['wall_time_s'] / 60:.1f} min |")
+        lines.append(f"| `{r['folder']}` | {r['label']} | {run_protocol(r)} | {','.join(map(str, r['tasks']))} | "
+                     f"{','.join(map(str, r['seeds']))} ({seed_group(r['seeds'])}) | {r.get('preset', '')} | "
+                     f"{optimizer_summary(r)} | {r['env_steps']:,} | {r['wall_time_s'] / 60:.1f} min |")
+    lines += protocol_tables(runs)
+    lines += hypernetwork_over_storage(runs)
+    for caption, path in images or []:
+        lines += ["", f"![{caption}]({path})"]
     lines += ["", "## Learning curves (current task, mean over seeds)", "",
               "Policy steps into the task at the first evaluation with success >= 0.9 (\"-\": never), and the "
               "task's last evaluation and training figures.", "",
@@ -458,7 +595,15 @@ def main(argv=None):
             command += f" {flag} {value}"
     if args.title != "Results":
         command += f" --title {shlex.quote(args.title)}"
-    text = render(runs, title=args.title, notes=notes, command=command)
+    images = None
+    if args.plot is not None:  # embedded, relative to the page
+        import os
+
+        here = (args.out.parent if args.out is not None else Path.cwd()).resolve()
+        rel = lambda p: os.path.relpath(p.resolve(), here)  # noqa: E731
+        images = [("Learning curves: eval success per task, mean +- SEM over seeds", rel(args.plot)),
+                  ("R matrices (mean over seeds)", rel(r_matrix_path(args.plot)))]
+    text = render(runs, title=args.title, notes=notes, command=command, images=images)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)

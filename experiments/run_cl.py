@@ -1,6 +1,6 @@
 """Continual-learning study: train a method through a task sequence, evaluate, write results.
 
-    python -m experiments.run_cl --method hnppo --tasks 0-5 --seeds 1,27182,31415 --preset cpu --out runs/NAME
+    python -m experiments.run_cl --method hnppo --tasks 0-5 --seeds 100,200,300 --preset cpu --protocol adaptive --out runs/NAME
 
 The argument parser and presets around :func:`hnppo_jax.study.run_study` (the study loop, its programs,
 checkpoints and outputs live there, for notebooks and other tools to call).
@@ -11,8 +11,8 @@ curve) and a progress line; after the task, row i of the accuracy matrix R and a
 (``checkpoints/after_task_<i>/``, an orbax checkpoint of the agent states, and ``after_task_<i>.progress.json``).
 ``--resume`` continues after the last finished task and ends with the same numbers as an uninterrupted run.
 
-R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j);
-ppo-finetune the current agent; ppo and hnppo-fresh (a new agent per task) the agent trained on task j
+R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j),
+ppo-stored its stored network of task min(i, j); ppo-finetune the current agent; ppo and hnppo-fresh (a new agent per task) the agent trained on task j
 when j <= i and the current agent when j > i (``--per-task-eval own``), or the current agent (trained on
 task i) everywhere (``--per-task-eval current``, the default: the reading that gives the paper's PPO its
 REM of 0.29; with ``own`` these methods cannot forget by construction).
@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"the task protocol, one of {', '.join(PROTOCOLS)} (hnppo_jax/protocol.py): paper (the "
                         "preset's fixed budgets, no schedule) or adaptive (budget scale, early end at 0.9 with "
                         "the budget carried, stall restarts, critic reset); the same for every method. Default: "
-                        "adaptive, or with --resume the one the study ran")
+                        "the preset's (cpu: adaptive; paper, smoke: paper), or with --resume the one the study ran")
     p.add_argument("--out", required=True, type=Path, help="the study's folder (study.json, checkpoints, results)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
     p.add_argument("--branch-from", type=Path, default=None,
@@ -379,7 +379,7 @@ def resolve_protocol(args, method: str):
     elif args.resume and (args.out / "study.json").is_file():
         base = recorded_protocol(args.out)
     else:
-        base = named("adaptive")
+        base = named(PRESETS[args.preset].protocol)
     protocol = base.for_method(method)
     changes = {}
     for field, flag in PROTOCOL_FLAGS.items():

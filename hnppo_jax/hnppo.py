@@ -306,7 +306,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     there): the previous task's network's success on this task (traced scalar); at least
     ``config.transfer_threshold`` keeps that network, below it resets its output layer. ``source`` (a task
     start other than ``drawn``; None: ``task_id - 1``): the earlier task whose recorded network the new task
-    starts from (``TrainConfig.restart_source``).
+    starts from (the protocol's ``restart_source``, :mod:`hnppo_jax.protocol`).
     """
     if isinstance(task_id, int) and not 0 <= task_id < config.max_tasks:
         raise ValueError(f"start_task: task_id must be in [0, {config.max_tasks}), got {task_id}")

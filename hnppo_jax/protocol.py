@@ -130,6 +130,10 @@ class TaskProtocol:
                     raise ValueError(f"protocol {self.name!r}: {method} starts a new agent at every task (a "
                                      f"restart is a new agent too), so it cannot take {field}={getattr(self, field)!r}")
             return
+        if self.critic_reset and task_start == "drawn":
+            raise ValueError(f"protocol {self.name!r}: its critic reset writes the new task's critic into a start "
+                             f"that begins at the previous network, and {method}'s task start is 'drawn' (choose "
+                             "another task start, e.g. previous, or another protocol)")
         carried = method in ("ppo-finetune", "ppo-stored")
         if self.restart_start is not None:
             from hnppo_jax.hnppo import TASK_STARTS

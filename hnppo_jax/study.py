@@ -6,8 +6,8 @@ curve); after the task, row i of the accuracy matrix R and (with ``out``) a chec
 (``checkpoints/after_task_<i>/``, an orbax checkpoint of the agent states, and ``after_task_<i>.progress.json``).
 A resumed study ends with the same numbers as an uninterrupted one.
 
-R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j);
-ppo-finetune the current agent; ppo and hnppo-fresh (a new agent per task) the agent trained on task j
+R[i][j] (success on task j after training task i): hnppo / hnppo-fc use the embedding of task min(i, j),
+ppo-stored the network it stored for task min(i, j); ppo-finetune the current agent; ppo and hnppo-fresh (a new agent per task) the agent trained on task j
 when j <= i and the current agent when j > i (``per_task_eval="own"``), or the current agent (trained on
 task i) everywhere (``"current"``, the default: the reading that gives the paper's PPO its REM of 0.29;
 with ``own`` these methods cannot forget by construction).

@@ -214,3 +214,60 @@ def test_ppo_stored_is_hnppo_fc_up_to_rounding():
     # the R readings: each earlier task with its own network, as hnppo-fc's min(i, j) embedding
     plain = study.run_study(TrainConfig(method="ppo-finetune", **base), (0, 1, 2), (1, 2))
     assert plain["restarts"] == stored["restarts"]
+
+
+def test_footprint_counts_what_each_method_keeps():
+    """The reference's sizes (the paper's appendix): 5,580 actor and 5,249 critic numbers, hypernetworks of
+    3,992,780 (+fc) and 7,357,389 numbers; a stored network per task grows by one actor and is exact for any
+    task count, the output rule's head for at most its features + 1."""
+    from hnppo_jax.footprint import exact_text, human_bytes, kept_after_training, target_numbers
+
+    net = {"obs_dim": 15, "action_dim": 6, "hidden": [64, 64]}
+    assert target_numbers(net) == (5580, 5249)
+    hn = {"network": net, "hypernet_hidden": [640, 640], "embedding_dim": 8, "update_rule": "output"}
+    fc = kept_after_training({"method": "hnppo-fc", "hnppo": hn}, 6)
+    assert fc["numbers"] == 3_992_780 + 6 * 8 and fc["exact_up_to"] == 641 and fc["per_task"] == 8
+    gen = kept_after_training({"method": "hnppo", "hnppo": {**hn, "update_rule": "paper"}}, 6)
+    assert gen["numbers"] == 7_357_389 + 48 and exact_text(gen["exact_up_to"]) == "not exact (soft penalty)"
+    stored = kept_after_training({"method": "ppo-stored", "ppo": {"network": net}}, 6)
+    assert (stored["numbers"], stored["per_task"], stored["exact_up_to"]) == (6 * 5580, 5580, None)
+    assert kept_after_training({"method": "ppo-finetune", "ppo": {"network": net}}, 6)["exact_up_to"] == 1
+    assert human_bytes(4 * 33_480) == "134 KB" and human_bytes(4 * 3_992_828) == "16 MB"
+
+
+def test_interval_estimates_are_rliables_iqm_with_a_reproducible_interval():
+    from hnppo_jax.metrics import interval_estimates
+
+    est = interval_estimates([0.2, 0.9, 1.0, 1.0])
+    assert est["iqm"] == pytest.approx(0.95)  # the middle two of four
+    assert est["low"] <= est["iqm"] <= est["high"] and est["mean"] == pytest.approx(0.775)
+    assert interval_estimates([0.2, 0.9, 1.0, 1.0]) == est  # the bootstrap's draws are seeded
+    assert interval_estimates([0.5, 0.5, 0.5])["low"] == 0.5
+    with pytest.raises(ValueError, match="finite per-seed values"):
+        interval_estimates([0.5, float("nan")])
+
+
+def test_report_tables_by_protocol_and_the_stored_network_row(tmp_path):
+    """The report groups six-task runs by (protocol, seed group), scores A and REM with rliable's IQM and
+    interval beside mean +- SEM, counts what each method keeps, sets each HN method against the stored-
+    network row of the same group, and embeds the figures it draws."""
+    from experiments import report
+    from hnppo_jax.metrics import interval_estimates
+
+    window = json.loads((RUNS / "hnppo-fc-window-0-5-3s" / "results.json").read_text())
+    stored = tmp_path / "stored"  # a stand-in stored-network run: hnppo-fc's numbers under ppo-stored's name
+    stored.mkdir()
+    rec = {**window, "method": "ppo-stored",
+           "config": {**window["config"], "method": "ppo-stored", "ppo": {"network": window["config"]["hnppo"]["network"]}}}
+    (stored / "results.json").write_text(json.dumps(rec))
+    md, png = tmp_path / "page" / "C.md", tmp_path / "C.png"
+    text = report.main([str(RUNS / "ppo-144-0-5-3s"), str(RUNS / "hnppo-fc-window-0-5-3s"), str(stored),
+                        "--out", str(md), "--plot", str(png)])
+    assert "| method | paper, tuning seeds: A | REM | adaptive, tuning seeds: A | REM |" in text
+    a = interval_estimates([d["accuracy"] for d in window["metrics"]["per_seed"]])
+    assert f"| hnppo-fc |  |  | {a['iqm']:.3f} [{a['low']:.3f}, {a['high']:.3f}]" in text
+    assert "3,992,828 (16 MB) | +8 per task | N <= 641 |" in text and "33,480 (134 KB) | +5,580 per task | any N |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| hnppo-fc `") and "stored`" in line)
+    assert "= +0.000 |" in row and "(119x)" in row  # the same numbers, 119 times the memory
+    assert "![Learning curves" in text and "](../C.png)" in text and "](../C_R.png)" in text
+    assert report.run_protocol(json.loads((RUNS / "hnppo-alternate-0-5-3s" / "results.json").read_text())) == "custom"

@@ -89,8 +89,9 @@ def test_seeds_differ_from_one_compile(runs):
             ["--method", m, "--out", "x", *SMOKE, *EXTRA.get(m, [])]), None)
         kinds[cfg.program_key()] = study_lib.chunk_program(cfg.program_key())
     assert len(kinds) == 3  # ppo (ppo, ppo-finetune), hnppo (hnppo, hnppo-fresh), hnppo-fc
-    for prog in kinds.values():
-        assert prog._cache_size() == 1
+    for key, prog in kinds.items():
+        # the plain-PPO program is traced once per agent state: a new agent, and one with its stored copies
+        assert prog._cache_size() == (2 if key.method == "ppo" else 1), key.method
     cfg = run_cl.build_config(run_cl.build_parser().parse_args(["--method", "ppo", "--out", "x", *SMOKE]), None)
     assert study_lib.eval_program(cfg.env, cfg.eval_worlds, cfg.eval_seed)._cache_size() == 1
 

@@ -1,0 +1,16 @@
+"""The seeds every tuning run used (the paper's three) and the held-out seeds that no tuning run used.
+
+Results are reported on the held-out seeds; a figure on the tuning seeds says so (docs/DECISIONS.md,
+"Tuning and held-out seeds").
+"""
+
+TUNING_SEEDS = (1, 27182, 31415)
+HELD_OUT_SEEDS = (100, 200, 300)
+
+
+def seed_group(seeds) -> str:
+    """``tuning`` (all tuning seeds), ``held-out`` (none of them) or ``mixed``."""
+    seeds = set(int(s) for s in seeds)
+    if seeds <= set(TUNING_SEEDS):
+        return "tuning"
+    return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"
