@@ -81,8 +81,8 @@ def study_actor(config, study, progs, agents, actors, k, task, per_task_eval=Non
 
     q = study["tasks"].index(task)
     fresh = config.method in train.FRESH_PER_TASK
-    if config.is_hn and not fresh:
-        return progs["actor"](agents, train.agent_slot(config, q))
+    if config.scores_by_slot:  # task min(k, q)'s network: generated, or ppo-stored's copy
+        return progs["actor"](agents, train.agent_slot(config, min(k, q)))
     if fresh:  # the study's choice: each task's own network, or the latest one on every task
         return actors[q] if (per_task_eval or study.get("per_task_eval")) == "own" else actors[k]
     return progs["actor"](agents, 0)

@@ -15,7 +15,7 @@ from experiments import run_cl
 from hnppo_jax import study as study_lib
 from hnppo_jax.metrics import cl_metrics
 
-METHODS = ("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc")
+METHODS = ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc")
 SMOKE = ["--tasks", "0,1", "--seeds", "1,2", "--preset", "smoke", "--protocol", "paper", "--quiet"]
 # hnppo-fc runs with the transfer-gated start: its gate is then covered end to end at no extra compile
 # (hnppo-fc has its own chunk program either way).
@@ -88,7 +88,7 @@ def test_seeds_differ_from_one_compile(runs):
         cfg = run_cl.build_config(run_cl.build_parser().parse_args(
             ["--method", m, "--out", "x", *SMOKE, *EXTRA.get(m, [])]), None)
         kinds[cfg.program_key()] = study_lib.chunk_program(cfg.program_key())
-    assert len(kinds) == 3  # ppo (ppo, ppo-finetune), hnppo (hnppo, hnppo-fresh), hnppo-fc
+    assert len(kinds) == 3  # ppo (ppo, ppo-finetune, ppo-stored), hnppo (hnppo, hnppo-fresh), hnppo-fc
     for key, prog in kinds.items():
         # the plain-PPO program is traced once per agent state: a new agent, and one with its stored copies
         assert prog._cache_size() == (2 if key.method == "ppo" else 1), key.method
@@ -274,7 +274,7 @@ def test_same_seed_twice_identical(runs):
     assert _numbers(_load(again)) == _numbers(_load(outs["hnppo"]))
 
 
-@pytest.mark.parametrize("method", ["hnppo", "ppo"])
+@pytest.mark.parametrize("method", ["hnppo", "ppo", "ppo-stored"])
 def test_resume_equals_uninterrupted(runs, method):
     root, outs = runs
     out = root / f"{method}-resumed"
@@ -795,7 +795,7 @@ def test_adam_flavor_only_for_hnppo_methods(capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("method", ("ppo", "ppo-finetune", "hnppo"))
+@pytest.mark.parametrize("method", ("ppo", "ppo-finetune", "ppo-stored", "hnppo"))
 def test_evaluate_cli_reproduces_the_study_row(runs, method, capsys):
     from experiments import evaluate
 
