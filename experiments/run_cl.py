@@ -219,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile-cache", default=os.environ.get("HNPPO_JAX_CACHE"),
                    help="JAX persistent compilation cache dir (default $HNPPO_JAX_CACHE; none if unset)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument("--no-tensorboard", action="store_true",
+                   help="write no TensorBoard curves (default: per-seed scalars at every chunk and the R matrix "
+                        "after every task into --out/tensorboard; `tensorboard --logdir OUT` shows them)")
     p.add_argument("--stop-after-task", type=int, default=None, help=argparse.SUPPRESS)  # tests: interrupt
     return p
 
@@ -461,16 +464,51 @@ def _check_out(out: Path, record: dict, resume: bool, parser) -> None:
 
 
 
-def run(config, args, log=print, record: dict | None = None) -> dict:
+def run(config, args, log=print, record: dict | None = None, on_progress=None) -> dict:
     """The study that ``args`` names (its --out, --resume, --stop-after-task, --per-task-eval, --devices);
-    ``record``: its record (default :func:`config_record`)."""
+    ``record``: its record (default :func:`config_record`); ``on_progress``: run_study's event callback."""
     from hnppo_jax.layout import SeedLayout
     from hnppo_jax.study import run_study
 
     return run_study(config, args.tasks, args.seeds, args.out, resume=args.resume,
                      per_task_eval=args.per_task_eval, stop_after_task=args.stop_after_task,
                      record=record or config_record(config, args), label=args.method, log=log,
-                     layout=SeedLayout(args.devices))
+                     on_progress=on_progress, layout=SeedLayout(args.devices))
+
+
+def progress_callbacks(args, log):
+    """``(log, on_progress, close)``: TensorBoard curves into --out/tensorboard (unless --no-tensorboard; the
+    writing process only) and, on a terminal without --quiet, a tqdm bar over the policy steps with the
+    plain lines printed above it."""
+    from hnppo_jax import study as study_lib
+
+    tb = None
+    if not args.no_tensorboard and study_lib.is_writer():
+        from hnppo_jax.tensorboard import TensorBoardLog
+
+        tb = TensorBoardLog(args.out / "tensorboard", args.seeds)
+    bar = None
+    if not args.quiet and sys.stdout.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, unit=" steps", desc=args.method, dynamic_ncols=True, leave=True)
+        log = bar.write
+
+    def on_progress(event):
+        if tb is not None:
+            tb(event)
+        if bar is not None and event["kind"] in ("start", "chunk"):
+            bar.total = event.get("total_env_steps", bar.total)
+            bar.n = event["env_steps"]
+            bar.refresh()
+
+    def close():
+        if tb is not None:
+            tb.close()
+        if bar is not None:
+            bar.close()
+
+    return log, on_progress, close
 
 
 def main(argv=None) -> dict:
@@ -519,12 +557,15 @@ def main(argv=None) -> dict:
     log = (lambda *a, **k: None) if args.quiet else functools.partial(print, flush=True)
     from hnppo_jax.study import CheckpointError, StudyWriteError
 
+    log, on_progress, close = progress_callbacks(args, log)
     try:
-        return run(config, args, log, record)
+        return run(config, args, log, record, on_progress)
     except CheckpointError as exc:  # nothing was changed in --out: the damaged files are left for a look
         parser.error(f"--resume: {exc}")
     except StudyWriteError as exc:  # a full disk: what finished is on disk, the message says how to go on
         parser.exit(1, f"{parser.prog}: error: {exc}\n")
+    finally:
+        close()
 
 
 if __name__ == "__main__":

@@ -501,8 +501,10 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     position and return ``{"stopped": True, "progress": ...}``. ``record``: the study's identity written
     into study.json / results.json (default :func:`study_record`). ``label``: the method's name in logs
     and plots (default ``config.method``). ``log(line)``: human progress lines. ``on_progress(event)``:
-    a dict after every chunk (``"kind": "chunk"``: task, position, chunk, env steps, per-seed eval
-    success, train success, steps/s) and every task (``"kind": "task"``: its R row per seed).
+    a dict at the start (``"kind": "start"``: env steps so far, whether it resumed, R's rows so far), after
+    every chunk (``"kind": "chunk"``: task, position, chunk, env steps, per-seed eval success, train
+    success, reward, the task's restarts and non-finite counts so far, steps/s) and every task
+    (``"kind": "task"``: its R row per seed, env steps).
     ``layout``: the seed axis split over devices (:class:`hnppo_jax.layout.SeedLayout`; None: one device);
     a seed's keys do not depend on it (its float32 rounding does: docs/SCALING.md). In a multi-process run every process calls this with the same
     arguments and process 0 writes the files.
@@ -582,6 +584,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
             raise _write_failed(exc, str(out / "study.json"), out) from exc
     keep_finite = finite_guard_program()
 
+    emit({"kind": "start", "env_steps": progress["env_steps"], "resumed": found is not None, "rows": progress["rows"]})
     t_start = time.time() - progress["wall_time_s"]
     total_steps = sum(config.updates_per_task[t] * config.batch_size for t in tasks)
     fresh = config.method in train.FRESH_PER_TASK
@@ -640,7 +643,10 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
                   "env_steps": progress["env_steps"], "total_env_steps": total_steps,
                   "steps_per_s": n_seeds * config.eval_every * config.batch_size / dt,
                   "success": [curve["success"][s][-1] for s in range(n_seeds)],
-                  "train_success": [curve["train_success"][s][-1] for s in range(n_seeds)]})
+                  "train_success": [curve["train_success"][s][-1] for s in range(n_seeds)],
+                  "reward": [curve["reward"][s][-1] for s in range(n_seeds)],
+                  "restarts": [len(r) for r in restarts], "nonfinite_updates": nf_updates.tolist(),
+                  "nonfinite_resets": nf_resets.tolist()})
             log(f"[{label}] task {task} ({TASKS[task].name}) {pos + 1}/{len(tasks)} chunk {c + 1}/{n_chunks} "
                 f"steps {progress['env_steps']}/{total_steps} per seed | {n_seeds * config.eval_every * config.batch_size / dt:.0f} "
                 f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
@@ -712,7 +718,7 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
             except OSError as exc:
                 _remove_partial_checkpoint(ck)
                 raise _write_failed(exc, f"checkpoint {ck}", out) from exc
-        emit({"kind": "task", "task": task, "position": pos, "row": row.tolist()})
+        emit({"kind": "task", "task": task, "position": pos, "row": row.tolist(), "env_steps": progress["env_steps"]})
         log(f"[{label}] task {task} done: R row {np.round(row, 3).tolist()} ({format_time(progress['wall_time_s'])})")
         if stop_after_task is not None and pos >= stop_after_task:
             log(f"[{label}] stopping after task position {pos} (--stop-after-task)")
