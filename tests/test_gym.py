@@ -4,9 +4,9 @@ vector env, rendering and bad input."""
 import numpy as np
 import pytest
 
-gymnasium = pytest.importorskip("gymnasium")  # a core dependency: this never skips after the README's install
+import gymnasium
 
-from door_mjx import gym as door_gym  # noqa: E402
+from door_mjx import gym as door_gym
 
 
 def test_every_task_passes_gymnasiums_check_env():
@@ -96,3 +96,17 @@ def test_bench_gym_refuses_bad_sizes(capsys):
         with pytest.raises(SystemExit) as exc:
             bench_gym.main([flag, "0"])
         assert exc.value.code == 2 and f"{flag} must be >= 1" in capsys.readouterr().err
+
+
+def test_a_cleanrl_style_ppo_loop_drives_the_vector_env(capsys):
+    """experiments.gym_ppo: a few PPO updates through the Gymnasium API alone; the episodes that the time
+    limit ends are counted and the agent's loss is finite. Bad sizes are refused before anything runs."""
+    from experiments import gym_ppo
+
+    history = gym_ppo.train(task=0, num_envs=4, num_steps=8, updates=2, epochs=1, minibatches=2, episode_length=8)
+    assert [h["update"] for h in history] == [0, 1]
+    assert all(h["episodes"] == 4 and np.isfinite(h["loss"]) and np.isfinite(h["reward"]) for h in history)
+    assert "update 1: reward" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        gym_ppo.main(["--num-envs", "3", "--num-steps", "3", "--minibatches", "2"])
+    assert exc.value.code == 2 and "does not split into 2 minibatches" in capsys.readouterr().err
