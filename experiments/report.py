@@ -367,8 +367,8 @@ def protocol_tables(runs: list[dict]) -> list[str]:
     for p, sg in order:
         lines += ["", f"### Protocol `{p}`, {sg} seeds", "",
                   "| method | run | seeds | A: IQM [95% CI] | A: mean +- SEM | REM: IQM [95% CI] | REM: mean +- SEM | "
-                  "after-training success | kept after training (N = 6) | growth | exact for |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "after-training success | kept after training (N = 6) | growth | exact for | compression |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for m in labels:
             r = groups[(p, sg)].get(m)
             if r is None:
@@ -377,10 +377,10 @@ def protocol_tables(runs: list[dict]) -> list[str]:
             after, after_sem = _after_training(r)
             kept = kept_after_training(r["config"], 6) if r.get("config") else None
             mem = (f"{kept['numbers']:,} ({human_bytes(kept['bytes'])})", growth_text(kept["per_task"]),
-                   exact_text(kept["exact_up_to"])) if kept else ("", "", "")
+                   exact_text(kept["exact_up_to"]), f"{kept['compression_ratio']:.3g}") if kept else ("", "", "", "")
             lines.append(f"| {m} | `{r['folder']}` | {','.join(map(str, r['seeds']))} | {_iqm_cell(a)} | "
                          f"{a['mean']:.3f} +- {a['sem']:.3f} | {_iqm_cell(rem)} | {rem['mean']:.3f} +- {rem['sem']:.3f} | "
-                         f"{after:.3f} +- {after_sem:.3f} | {mem[0]} | {mem[1]} | {mem[2]} |")
+                         f"{after:.3f} +- {after_sem:.3f} | {mem[0]} | {mem[1]} | {mem[2]} | {mem[3]} |")
     return lines
 
 

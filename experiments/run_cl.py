@@ -205,6 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--transfer-threshold", type=float, default=None,
                    help="transfer-gated start: the previous network's success on the new task (fresh training "
                         "worlds) at or above which it is kept (default 0.5)")
+    g.add_argument("--chunk-size", type=int, default=None,
+                   help="HN-PPO: a chunked hypernetwork emitting this many target numbers per chunk (0: one output "
+                        "layer for all, the reference; chunked takes the paper rule, the torch init and the drawn "
+                        "start; hnppo_jax/hypernet.py)")
+    g.add_argument("--chunk-embedding-dim", type=int, default=None, help="HN-PPO, chunked: the chunk embeddings' size")
+    g.add_argument("--hypernet-hidden", type=_widths, default=None,
+                   help="HN-PPO: the hypernetwork's hidden widths, e.g. 640,640 (the reference) or 64,64")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
                    help="HN-PPO's Adam: torch (the reference, eps before bias correction) or optax")
     p.add_argument("--backend", choices=("auto", "mjx", "mujoco"), default="auto",
@@ -224,6 +231,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "after every task into --out/tensorboard; `tensorboard --logdir OUT` shows them)")
     p.add_argument("--stop-after-task", type=int, default=None, help=argparse.SUPPRESS)  # tests: interrupt
     return p
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {text!r}") from None
+    if not widths or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"widths must be positive, got {text!r}")
+    return widths
 
 
 def _rate_or_off(text: str):
@@ -311,6 +328,8 @@ def build_config(args, parser):
             value_loss=pick(args.value_loss, hn_default.loss.value_loss),
             mean_bound_coef=pick(args.mean_bound_coef, hn_default.loss.mean_bound_coef))
         hn_only = {"--beta": beta, "--embedding-dim": args.embedding_dim, "--adam-flavor": args.adam_flavor,
+                   "--chunk-size": args.chunk_size, "--chunk-embedding-dim": args.chunk_embedding_dim,
+                   "--hypernet-hidden": args.hypernet_hidden,
                    "--critic-lr": args.critic_lr, "--head-lr": args.head_lr, "--hnet-init": args.hnet_init,
                    "--update-rule": args.update_rule, "--head-bias-lr": args.head_bias_lr,
                    "--hidden-lr": args.hidden_lr, "--embedding-lr": args.embedding_lr,
@@ -333,7 +352,10 @@ def build_config(args, parser):
             critic_start="reset" if method == "hnppo" and protocol.critic_reset else hn_default.critic_start,
             transfer_threshold=pick(args.transfer_threshold, hn_default.transfer_threshold),
             start_keep=pick(args.start_keep, hn_default.start_keep),
-            embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss)
+            embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss,
+            chunk_size=pick(args.chunk_size, hn_default.chunk_size),
+            chunk_embedding_dim=pick(args.chunk_embedding_dim, hn_default.chunk_embedding_dim),
+            **({} if args.hypernet_hidden is None else {"hypernet_hidden": args.hypernet_hidden}))
         if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
             parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
         if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, protocol.restart_start):

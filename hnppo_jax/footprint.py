@@ -31,7 +31,8 @@ def target_numbers(network: dict) -> tuple[int, int]:
 def kept_after_training(config: dict, n_tasks: int) -> dict:
     """For a recorded TrainConfig dict (study.json's ``config``) and ``n_tasks``: ``numbers`` and ``bytes``
     kept to act on every task, ``per_task`` (what one more task adds), ``exact_up_to`` (the largest N held
-    exactly; None: any N) and ``what`` (one line)."""
+    exactly; None: any N), ``what`` (one line) and ``compression_ratio`` (``numbers`` over the N target
+    networks' numbers: below 1 it is smaller than a list of them)."""
     method = config["method"]
     hn = config.get("hnppo") or {}
     network = (hn.get("network") if method.startswith("hnppo") else (config.get("ppo") or {}).get("network")) or \
@@ -41,7 +42,12 @@ def kept_after_training(config: dict, n_tasks: int) -> dict:
         n_out = actor + (critic if method != "hnppo-fc" else 0)
         hidden = list(hn.get("hypernet_hidden", [640, 640]))
         emb = int(hn.get("embedding_dim", 8))
-        theta = mlp_numbers([emb, *hidden, n_out])
+        chunk = int(hn.get("chunk_size", 0) or 0)
+        if chunk:  # a chunked hypernetwork: chunk embeddings and one body emitting a chunk
+            d_c, n_chunks = int(hn.get("chunk_embedding_dim", 8)), -(-n_out // chunk)
+            theta = n_chunks * d_c + mlp_numbers([emb + d_c, *hidden, chunk])
+        else:
+            theta = mlp_numbers([emb, *hidden, n_out])
         if method == "hnppo-fresh":  # scored with the current agent: one hypernetwork, one task exact
             numbers, per_task, exact, what = theta + emb, 0, 1, "the last task's hypernetwork"
         else:
@@ -54,7 +60,10 @@ def kept_after_training(config: dict, n_tasks: int) -> dict:
         numbers, per_task, exact, what = actor * n_tasks, actor, None, f"{n_tasks} stored actors of {actor:,}"
     else:  # ppo, ppo-finetune: the current agent acts on every task
         numbers, per_task, exact, what = actor, 0, 1, "the current actor"
-    return {"numbers": numbers, "bytes": 4 * numbers, "per_task": per_task, "exact_up_to": exact, "what": what}
+    generated = {"hnppo": actor + critic, "hnppo-fc": actor, "hnppo-fresh": actor + critic}.get(method, actor)
+    return {"numbers": numbers, "bytes": 4 * numbers, "per_task": per_task, "exact_up_to": exact, "what": what,
+            # what is kept over the task networks it stands for (< 1: smaller than a stored list)
+            "compression_ratio": numbers / (generated * n_tasks)}
 
 
 def human_bytes(n: int) -> str:

@@ -116,6 +116,8 @@ class HNPPOConfig:
     generated_critic: bool = True
     embedding_dim: int = 8
     hypernet_hidden: tuple[int, ...] = (640, 640)
+    chunk_size: int = 0  # > 0: a chunked hypernetwork (hypernet.ChunkedHyperNetwork; paper rule, torch init)
+    chunk_embedding_dim: int = 8
     max_tasks: int = 6
     lr: float = 0.005
     embedding_lr: float | None = None
@@ -188,12 +190,21 @@ class HNPPOConfig:
             raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
                              "update_rule='output' (the head is solved, hidden layers and embeddings stay fixed)")
         object.__setattr__(self, "hypernet_hidden", tuple(self.hypernet_hidden))
-        _ = self.hypernet_spec  # building it validates embedding_dim and hypernet_hidden (HypernetSpec's checks)
+        spec = self.hypernet_spec  # building it validates the sizes (HypernetSpec's checks)
+        if spec.chunked and self.update_rule == "output":
+            raise ValueError("HNPPOConfig: the output rule solves for one feature vector per task; a chunked "
+                             "hypernetwork has one per chunk: use update_rule='paper'")
+        if spec.chunked and self.hnet_init != "torch":
+            raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch', not {self.hnet_init!r}")
+        if spec.chunked and self.task_start != "drawn":
+            raise ValueError("HNPPOConfig: a chunked hypernetwork starts a task at its drawn embedding (the other "
+                             f"starts solve the output layer for one task), not {self.task_start!r}")
 
     @property
     def hypernet_spec(self) -> HypernetSpec:
         return HypernetSpec(target=self.network, generated_critic=self.generated_critic,
-                            embedding_dim=self.embedding_dim, hidden=self.hypernet_hidden)
+                            embedding_dim=self.embedding_dim, hidden=self.hypernet_hidden,
+                            chunk_size=self.chunk_size, chunk_embedding_dim=self.chunk_embedding_dim)
 
 
 @struct.dataclass

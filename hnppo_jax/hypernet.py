@@ -45,6 +45,10 @@ class HypernetSpec:
     generated_critic: bool = True
     embedding_dim: int = 8
     hidden: tuple[int, ...] = (640, 640)
+    # chunk_size > 0: a chunked hypernetwork (von Oswald et al., ICLR 2020): a learned embedding per chunk
+    # beside the task embedding, and one small body that emits chunk_size numbers of the target at a time.
+    chunk_size: int = 0
+    chunk_embedding_dim: int = 8
 
     def __post_init__(self):
         if not isinstance(self.target, NetworkSpec):
@@ -55,6 +59,19 @@ class HypernetSpec:
         if any((not isinstance(h, int)) or h < 1 for h in hidden):
             raise ValueError(f"HypernetSpec.hidden must be a tuple of positive ints, got {self.hidden!r}")
         object.__setattr__(self, "hidden", hidden)
+        for name in ("chunk_size", "chunk_embedding_dim"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "chunk_size" else 1):
+                raise ValueError(f"HypernetSpec.{name} must be an int >= {0 if name == 'chunk_size' else 1}, got {v!r}")
+
+    @property
+    def chunked(self) -> bool:
+        return self.chunk_size > 0
+
+    @property
+    def n_chunks(self) -> int:
+        """Chunks that cover the generated vector (the last one's tail is dropped)."""
+        return math.ceil(self.n_outputs / self.chunk_size) if self.chunked else 1
 
     @property
     def n_outputs(self) -> int:
@@ -98,7 +115,34 @@ class HyperNetwork(nn.Module):
         return TorchDense(self.n_outputs, name="head")(x)
 
 
-def _module(spec: HypernetSpec) -> HyperNetwork:
+class ChunkedHyperNetwork(nn.Module):
+    """``embedding [..., emb] -> flat target weights [..., n_outputs]``, chunk by chunk: chunk k is
+    ``body([embedding, c_k])`` with ``c_k`` a learned chunk embedding (N(0, 1) at init) and ``body`` one
+    ReLU MLP with a linear ``chunk_size`` output shared by every chunk, so the hypernetwork can be smaller
+    than what it generates (von Oswald et al., ICLR 2020; hypnettorch's ``ChunkedHMLP``)."""
+
+    n_outputs: int
+    hidden: Sequence[int]
+    chunk_size: int
+    n_chunks: int
+    chunk_embedding_dim: int
+
+    @nn.compact
+    def __call__(self, embedding):
+        chunks = self.param("chunk_embeddings", nn.initializers.normal(1.0), (self.n_chunks, self.chunk_embedding_dim))
+        lead = embedding.shape[:-1]
+        e = jnp.broadcast_to(embedding[..., None, :], lead + (self.n_chunks, embedding.shape[-1]))
+        x = jnp.concatenate([e, jnp.broadcast_to(chunks, lead + chunks.shape)], axis=-1)
+        for i, width in enumerate(self.hidden):
+            x = nn.relu(TorchDense(width, name=f"hidden_{i}")(x))
+        out = TorchDense(self.chunk_size, name="head")(x)  # [..., n_chunks, chunk_size]
+        return out.reshape(lead + (self.n_chunks * self.chunk_size,))[..., :self.n_outputs]
+
+
+def _module(spec: HypernetSpec) -> nn.Module:
+    if spec.chunked:
+        return ChunkedHyperNetwork(n_outputs=spec.n_outputs, hidden=spec.hidden, chunk_size=spec.chunk_size,
+                                   n_chunks=spec.n_chunks, chunk_embedding_dim=spec.chunk_embedding_dim)
     return HyperNetwork(n_outputs=spec.n_outputs, hidden=spec.hidden)
 
 
@@ -106,6 +150,9 @@ def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Pa
     """Hypernetwork weights ``theta`` (embeddings excluded); ``init`` is one of :data:`HNET_INITS`."""
     if init not in HNET_INITS:
         raise ValueError(f"unknown hypernetwork init {init!r}; expected one of {HNET_INITS}")
+    if spec.chunked and init != "torch":
+        raise ValueError(f"a chunked hypernetwork takes the torch init, not {init!r}: its output layer is shared "
+                         "by every chunk, so no column can be set to one target tensor's init")
     torch_key, target_key = jax.random.split(key)
     dummy = jnp.zeros((spec.embedding_dim,), jnp.float32)
     theta = _module(spec).init(torch_key if init != "torch" else key, dummy)["params"]
@@ -170,8 +217,11 @@ def last_hidden(theta: Params, embedding: jax.Array) -> jax.Array:
     """The last hidden activation ``[..., hidden[-1]]`` of the hypernetwork (the features its head reads).
 
     The same function as :class:`HyperNetwork` up to the head: ``hypernet_apply(theta, e) ==
-    last_hidden(theta, e) @ head.kernel + head.bias`` (tested).
+    last_hidden(theta, e) @ head.kernel + head.bias`` (tested). Not defined for a chunked hypernetwork (its
+    features differ per chunk).
     """
+    if "chunk_embeddings" in theta:
+        raise ValueError("last_hidden: a chunked hypernetwork has no per-task features (one per chunk)")
     x = embedding
     i = 0
     while f"hidden_{i}" in theta:

@@ -1,0 +1,98 @@
+"""The chunked hypernetwork (hypernet.ChunkedHyperNetwork): smaller than the six networks it generates,
+the same function chunk by chunk, trained by the paper's regularized lookahead step."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hnppo_jax.hypernet import HypernetSpec, count_params, hypernet_apply, hypernet_init, generate_params
+
+COMPACT = HypernetSpec(hidden=(64, 64), chunk_size=256, chunk_embedding_dim=8)
+
+
+def test_a_compact_hypernetwork_is_smaller_than_what_it_generates_and_computes_chunk_by_chunk():
+    theta = hypernet_init(jax.random.PRNGKey(0), COMPACT)
+    assert COMPACT.n_chunks == 43 and COMPACT.n_outputs == 10_829
+    n = count_params(theta)
+    assert n == 43 * 8 + (16 * 64 + 64) + (64 * 64 + 64) + (64 * 256 + 256) and n < 6 * 10_829  # ratio < 1
+    e = jax.random.normal(jax.random.PRNGKey(1), (8,))
+    out = hypernet_apply(theta, e, COMPACT)
+    assert out.shape == (10_829,)
+    # chunk k is the body on [e, c_k]
+    k = 5
+    x = jnp.concatenate([e, theta["chunk_embeddings"][k]])
+    for i in range(2):
+        x = jax.nn.relu(x @ theta[f"hidden_{i}"]["kernel"] + theta[f"hidden_{i}"]["bias"])
+    chunk = x @ theta["head"]["kernel"] + theta["head"]["bias"]
+    np.testing.assert_allclose(out[k * 256:(k + 1) * 256], chunk, rtol=1e-5, atol=1e-6)
+    batch = hypernet_apply(theta, jnp.stack([e, 2 * e]), COMPACT)
+    np.testing.assert_allclose(batch[0], out, rtol=1e-6)
+    params = generate_params(theta, e, COMPACT)
+    assert params["actor"]["mean"]["weight"].shape == (6, 64) and params["critic"]["value"]["bias"].shape == (1,)
+
+
+def test_the_paper_rule_trains_a_compact_hypernetwork_and_holds_an_earlier_task():
+    """One regularized lookahead step at task 1 moves theta (chunk embeddings included) and the current
+    embedding; with a large beta the step keeps task 0's generated network closer to its target than
+    beta = 0 does."""
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task
+    from hnppo_jax.ppo import PPOBatch
+
+    cfg = HNPPOConfig(hypernet_hidden=(64, 64), chunk_size=256, lr=1e-3, max_grad_norm=1.0, beta=100.0)
+    state = start_task(start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg),
+                       1, jax.random.PRNGKey(2), cfg)
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    batch = PPOBatch(obs=jax.random.normal(k[0], (64, 15)), actions=jax.random.normal(k[1], (64, 6)),
+                     old_log_probs=jnp.full((64,), -8.0), old_values=jnp.zeros(64),
+                     advantages=jax.random.normal(k[2], (64,)), returns=jax.random.normal(k[3], (64,)))
+    drift = {}
+    for beta in (0.0, 100.0):
+        c = dataclasses.replace(cfg, beta=beta)
+        step = jax.jit(make_update_step(c))
+        s = state
+        for _ in range(5):
+            s, m = step(s, batch)
+        assert int(m["nonfinite"]) == 0 and np.isfinite(float(m["loss"]))
+        assert not np.allclose(s.theta["chunk_embeddings"], state.theta["chunk_embeddings"])
+        assert not np.allclose(s.embeddings[1], state.embeddings[1])
+        out0 = hypernet_apply(s.theta, s.embeddings[0], c.hypernet_spec)
+        drift[beta] = float(jnp.sum((out0 - state.targets[0]) ** 2))
+    assert drift[100.0] < drift[0.0]
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"update_rule": "output"}, "use update_rule='paper'"),
+    ({"hnet_init": "bias"}, "takes hnet_init='torch'"),
+    ({"task_start": "previous"}, "starts a task at its drawn embedding"),
+    ({"chunk_size": -1}, "chunk_size must be an int >= 0"),
+])
+def test_a_chunked_config_refuses_what_it_cannot_do(kwargs, message):
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    with pytest.raises(ValueError, match=message):
+        HNPPOConfig(**{"hypernet_hidden": (64, 64), "chunk_size": 256, **kwargs})
+    with pytest.raises(ValueError, match="takes the torch init"):
+        hypernet_init(jax.random.PRNGKey(0), COMPACT, "hyperfan")
+
+
+def test_the_cli_builds_a_compact_hn_ppo_and_the_report_counts_its_compression(capsys):
+    from experiments import run_cl
+    from hnppo_jax.footprint import kept_after_training
+
+    parser = run_cl.build_parser()
+    argv = ["--method", "hnppo", "--out", "x", "--protocol", "paper", "--update-rule", "paper", "--hnet-init", "torch",
+            "--task-start", "drawn", "--chunk-size", "256", "--hypernet-hidden", "64,64"]
+    config = run_cl.build_config(parser.parse_args(argv), parser)
+    assert config.hnppo.hypernet_spec == dataclasses.replace(COMPACT, generated_critic=True)
+    kept = kept_after_training(dataclasses.asdict(config), 6)
+    assert kept["numbers"] == count_params(hypernet_init(jax.random.PRNGKey(0), COMPACT)) + 6 * 8
+    assert kept["compression_ratio"] == pytest.approx(kept["numbers"] / (6 * 10_829)) and kept["compression_ratio"] < 1
+    with pytest.raises(SystemExit):
+        run_cl.build_config(parser.parse_args([*argv[:-4], "--chunk-size", "256", "--update-rule", "output"]), parser)
+    assert "use update_rule='paper'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        run_cl.build_config(parser.parse_args(["--method", "ppo", "--out", "x", "--chunk-size", "8"]), parser)
+    assert "apply to the hnppo methods" in capsys.readouterr().err
