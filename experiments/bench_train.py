@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(flag, type=int, default=None, help="default: the preset's")
     p.add_argument("--update-rule", choices=("paper", "output"), default=None,
                    help="HN-PPO's update rule (default: the preset's; see run_cl --help)")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="HN-PPO: a chunked (compact) hypernetwork of this chunk size, under the paper rule with the "
+                        "torch init, the drawn start and the paper protocol (run_cl --chunk-size)")
+    p.add_argument("--hypernet-hidden", default=None, help="HN-PPO: the hypernetwork's hidden widths, e.g. 64,64")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per figure (medians)")
     p.add_argument("--seeds", type=int, default=3, help="seeds of the vmapped run compared with 1 seed (default 3)")
     p.add_argument("--brax-steps", type=int, default=DEFAULT_BRAX_STEPS,
@@ -134,7 +138,13 @@ def _run_cl_config(args, parser, method):
         v = getattr(args, name)
         if v is not None:
             argv += ["--" + name.replace("_", "-"), str(v)]
-    if args.update_rule is not None and method in HN_METHOD_NAMES:
+    if method in HN_METHOD_NAMES and (args.chunk_size or args.hypernet_hidden):
+        if args.chunk_size:
+            argv += ["--chunk-size", str(args.chunk_size), "--update-rule", "paper", "--hnet-init", "torch",
+                     "--task-start", "drawn", "--protocol", "paper", "--lr", "2e-6", "--adam-flavor", "optax"]
+        if args.hypernet_hidden:
+            argv += ["--hypernet-hidden", args.hypernet_hidden]
+    if args.update_rule is not None and method in HN_METHOD_NAMES and not args.chunk_size:
         argv += ["--update-rule", args.update_rule]
         if args.update_rule == "paper" and PRESETS[args.preset].hnppo_update_rule == "output":
             # the paper rule with the preset's previous optimizer (the output rule's lr is PPO's)

@@ -96,3 +96,13 @@ def test_the_cli_builds_a_compact_hn_ppo_and_the_report_counts_its_compression(c
     with pytest.raises(SystemExit):
         run_cl.build_config(parser.parse_args(["--method", "ppo", "--out", "x", "--chunk-size", "8"]), parser)
     assert "apply to the hnppo methods" in capsys.readouterr().err
+
+
+def test_bench_train_builds_the_compact_hypernetworks_config():
+    from experiments import bench_train
+
+    args, config, peer = bench_train.parse(["--method", "hnppo", "--chunk-size", "256", "--hypernet-hidden", "64,64",
+                                            "--no-brax"])
+    spec = config.hnppo.hypernet_spec
+    assert (spec.chunk_size, spec.hidden, config.hnppo.update_rule, config.protocol.name) == (256, (64, 64), "paper", "paper")
+    assert peer.method == "ppo"
