@@ -530,6 +530,7 @@ def progress_callbacks(args, log):
         if bar is not None:
             bar.close()
 
+    on_progress.bar = bar  # (None without one)
     return log, on_progress, close
 
 

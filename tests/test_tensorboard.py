@@ -78,3 +78,26 @@ def test_no_tensorboard_and_a_full_disk(tmp_path, capsys, monkeypatch):
     assert (full / "results.json").is_file()
     steps = [e.step for e in _read(full / "tensorboard").Scalars("seed_1/eval_success")]
     assert steps == sorted(set(steps)) and steps[-1] == 256
+
+
+def test_a_terminal_gets_a_progress_bar_and_a_log_gets_plain_lines(tmp_path, monkeypatch, capsys):
+    """On a terminal (and without --quiet) the lines go above a tqdm bar that follows the policy steps; in a
+    log file, or with --quiet, there is no bar."""
+    import sys
+
+    parser = run_cl.build_parser()
+    args = parser.parse_args([*SMOKE[:-1], "--out", str(tmp_path / "s"), "--no-tensorboard"])
+    plain = print
+    log, on_progress, close = run_cl.progress_callbacks(args, plain)
+    assert log is plain and on_progress.bar is None  # pytest's captured stdout is not a terminal
+    close()
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True, raising=False)
+    log, on_progress, close = run_cl.progress_callbacks(args, plain)
+    bar = on_progress.bar
+    assert log is not plain and bar is not None and log == bar.write
+    on_progress({"kind": "start", "env_steps": 64, "resumed": True, "rows": []})
+    on_progress({"kind": "chunk", "env_steps": 128, "total_env_steps": 256})
+    assert (bar.n, bar.total) == (128, 256)
+    close()
+    quiet = parser.parse_args([*SMOKE, "--out", str(tmp_path / "q"), "--no-tensorboard"])
+    assert run_cl.progress_callbacks(quiet, plain)[0] is plain
