@@ -171,10 +171,8 @@ class DoorVectorEnv(gymnasium.vector.VectorEnv):
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         import jax
 
-        from door_mjx.env import DoorEnv
-
         self.task, self.num_envs = int(task), num_envs
-        self.door = DoorEnv(_config(config, world_seed, episode_length))
+        self.door = _programs(_config(config, world_seed, episode_length))[0]  # the scene DoorGymEnv shares
         self.single_observation_space, self.single_action_space = _spaces(self.door)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, num_envs)

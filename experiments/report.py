@@ -328,11 +328,6 @@ def _iqm_cell(est: dict) -> str:
     return f"{est['iqm']:.3f} [{est['low']:.3f}, {est['high']:.3f}]"
 
 
-def _stored_reading(r: dict) -> str:
-    """The reading of R a method's row is scored with in the protocol table: the recorded one."""
-    return "metrics"
-
-
 def protocol_tables(runs: list[dict]) -> list[str]:
     """The six-task runs by (protocol, seed group): per method, A and REM as the interquartile mean with its
     95% stratified-bootstrap interval (rliable) and as mean +- SEM, the after-training success, and what

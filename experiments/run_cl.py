@@ -423,8 +423,6 @@ def resolve_protocol(args, method: str):
                                          ("restart_source", "previous")) if k not in changes})
     if not changes:
         return protocol
-    import dataclasses
-
     protocol = dataclasses.replace(protocol, name="custom", **changes)
     return dataclasses.replace(protocol, name=identify(protocol, method))
 
@@ -432,8 +430,7 @@ def resolve_protocol(args, method: str):
 def recorded_protocol(out: Path):
     """The protocol a study folder's study.json ran (a record from before the protocol was one object is
     read through :func:`hnppo_jax.protocol.from_legacy`)."""
-    from hnppo_jax.protocol import protocol_from_dict
-    from hnppo_jax.protocol import from_legacy
+    from hnppo_jax.protocol import from_legacy, protocol_from_dict
 
     try:
         cfg = json.loads((out / "study.json").read_text())["config"]

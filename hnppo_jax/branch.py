@@ -110,9 +110,6 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
     skip = {"updates_per_task"} | (set() if config.is_hn else {"hnppo"})  # as study_identity
     a, b = ({k: v for k, v in json.loads(json.dumps(dataclasses.asdict(c.without_schedule()))).items()
              if k not in skip} for c in (old, config))
-    if a != b and a.get("protocol") != b.get("protocol"):
-        raise BranchError(f"--branch-from {source}: the protocols differ in the critic reset (it acts at every "
-                          "task start, so the first tasks would differ)")
     if a != b:
         diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         raise BranchError(f"--branch-from {source}: the configs differ in {', '.join(diff)}, not only in the "

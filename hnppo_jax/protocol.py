@@ -21,9 +21,6 @@ RESTART_CHECKS = ("last", "window-best")
 # The task starts a restart may begin with: the names of hnppo.TASK_STARTS that a fine-tuning agent with
 # stored networks can take too (hnppo_jax.train.make_agent).
 CARRIED_STARTS = ("previous", "previous-output-reset", "previous-shrink-perturb")
-# The fields that only schedule chunks on the host (they shape no compiled program).
-HOST_FIELDS = ("budget_scale", "end_task_at", "carry_budget", "restart_every", "restart_below", "restart_check",
-               "restart_start", "restart_source")
 
 
 def _rate(name, value, low_open: bool) -> None:
@@ -119,7 +116,7 @@ class TaskProtocol:
     def check_method(self, method: str, task_start: str) -> None:
         """Refuse a field ``method`` cannot take (ValueError, one line). ``task_start``: the method's own
         start of a new task (hnppo.TASK_STARTS' names; ``fresh`` for a new agent per task)."""
-        from hnppo_jax.train import FRESH_CRITIC, FRESH_PER_TASK
+        from hnppo_jax.train import FINETUNE_METHODS, FRESH_CRITIC, FRESH_PER_TASK
 
         if self.critic_reset and method in FRESH_CRITIC:
             raise ValueError(f"protocol {self.name!r}: {method}'s critic is new at every task already, so it "
@@ -134,7 +131,7 @@ class TaskProtocol:
             raise ValueError(f"protocol {self.name!r}: its critic reset writes the new task's critic into a start "
                              f"that begins at the previous network, and {method}'s task start is 'drawn' (choose "
                              "another task start, e.g. previous, or another protocol)")
-        carried = method in ("ppo-finetune", "ppo-stored")
+        carried = method in FINETUNE_METHODS
         if self.restart_start is not None:
             from hnppo_jax.hnppo import TASK_STARTS
 
