@@ -62,7 +62,7 @@ CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6
              hnppo_task_start="previous", hnppo_loss=PPO_BASELINE_LOSS, protocol="adaptive",
              doc="HN-PPO with the output update rule, the bias init and the previous-task start (PPO's Adam, lr "
                  "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3); throughput: "
-                 "python -m experiments.bench_train (docs/BENCHMARKS.md).")
+                 "python -m experiments.bench.train (docs/BENCHMARKS.md).")
 
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,

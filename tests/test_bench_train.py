@@ -1,4 +1,4 @@
-"""experiments.bench_train: bad input fails before anything is compiled; one tiny end-to-end run.
+"""experiments.bench.train: bad input fails before anything is compiled; one tiny end-to-end run.
 
 The run is the smoke preset with plain PPO and no brax peer (brax's compile alone would double this
 file's time); it compiles run_cl's programs once for the six tasks, the split's rollout and update, and
@@ -11,7 +11,8 @@ import math
 
 import pytest
 
-from experiments import bench_train, run_cl
+from experiments import run_cl
+from experiments.bench import train as bench_train
 
 TINY = ["--preset", "smoke", "--method", "ppo", "--repeats", "1", "--no-brax"]
 

@@ -99,7 +99,7 @@ def test_the_cli_builds_a_compact_hn_ppo_and_the_report_counts_its_compression(c
 
 
 def test_bench_train_builds_the_compact_hypernetworks_config():
-    from experiments import bench_train
+    from experiments.bench import train as bench_train
 
     args, config, peer = bench_train.parse(["--method", "hnppo", "--chunk-size", "256", "--hypernet-hidden", "64,64",
                                             "--no-brax"])

@@ -267,7 +267,7 @@ def test_paced_rates_move_the_generated_network_at_ppos_pace_under_the_paper_rul
 @pytest.mark.parametrize("argv,message", [(["--steps", "0"], "--steps must be >= 1"),
                                           (["--task", "0"], "--task must be in 1..5")])
 def test_probe_interference_refuses_bad_flags(argv, message, capsys):
-    from experiments import probe_interference
+    from experiments.probes import interference as probe_interference
 
     with pytest.raises(SystemExit) as exc:
         probe_interference.main(argv)

@@ -1,10 +1,10 @@
-"""experiments.discovery: attempts split at stall restarts, transfers left out, the per-window hazard."""
+"""experiments.probes.discovery: attempts split at stall restarts, transfers left out, the per-window hazard."""
 
 import json
 
 import pytest
 
-from experiments import discovery
+from experiments.probes import discovery
 
 
 def _results(success, restarts=None, task=2, train=None):

@@ -36,7 +36,7 @@ def batched(env):
 def scripted_runs(env):
     """Scripted episodes on one eval world of each task, pressing the lever (first half) or not (second).
     One world per task: every MJX episode costs seconds on CPU, and the scripted opener's every-world check
-    is `experiments.scripted_open --worlds 100` (README)."""
+    is `experiments.probes.scripted_open --worlds 100` (docs/ENV.md)."""
     n = 1
     m = 6 * n  # episodes per half
     task_ids = jnp.tile(jnp.repeat(ALL_TASKS, n), 2)

@@ -90,7 +90,7 @@ def test_render_and_bad_input():
 
 
 def test_bench_gym_refuses_bad_sizes(capsys):
-    from experiments import bench_gym
+    from experiments.bench import gym as bench_gym
 
     for flag in ("--num-envs", "--steps", "--repeats"):
         with pytest.raises(SystemExit) as exc:
@@ -99,9 +99,9 @@ def test_bench_gym_refuses_bad_sizes(capsys):
 
 
 def test_a_cleanrl_style_ppo_loop_drives_the_vector_env(capsys):
-    """experiments.gym_ppo: a few PPO updates through the Gymnasium API alone; the episodes that the time
+    """experiments.probes.gym_ppo: a few PPO updates through the Gymnasium API alone; the episodes that the time
     limit ends are counted and the agent's loss is finite. Bad sizes are refused before anything runs."""
-    from experiments import gym_ppo
+    from experiments.probes import gym_ppo
 
     history = gym_ppo.train(task=0, num_envs=4, num_steps=8, updates=2, epochs=1, minibatches=2, episode_length=8)
     assert [h["update"] for h in history] == [0, 1]

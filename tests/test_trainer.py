@@ -658,7 +658,7 @@ def test_presets_carry_their_hnppo_optimizer():
 
 
 def test_partial_results_of_a_finished_study_equal_its_results(runs, tmp_path, capsys):
-    from experiments import partial_results
+    from experiments.reliability import partial_results
 
     _, outs = runs
     for method in ("hnppo", "ppo"):
@@ -676,7 +676,7 @@ def test_partial_results_of_a_finished_study_equal_its_results(runs, tmp_path, c
 
 
 def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
-    from experiments import probe_task_start
+    from experiments.probes import task_start as probe_task_start
 
     with pytest.raises(SystemExit):
         probe_task_start.main([str(tmp_path), "--after-task", "0", "--task-start", "previous"])
@@ -699,7 +699,7 @@ def test_probe_task_start_refuses_what_it_cannot_continue(tmp_path, capsys):
 
 
 def test_probe_attempt_0_repeats_the_study_and_a_restart_attempt_draws_other_keys(runs, tmp_path, capsys):
-    from experiments import probe_task_start
+    from experiments.probes import task_start as probe_task_start
 
     _, outs = runs
     with pytest.raises(SystemExit):
@@ -723,7 +723,7 @@ def test_probe_attempt_0_repeats_the_study_and_a_restart_attempt_draws_other_key
 
 
 def test_probe_task_start_refuses_a_bad_noise_correlation(runs, capsys):
-    from experiments import probe_task_start
+    from experiments.probes import task_start as probe_task_start
 
     _, outs = runs
     with pytest.raises(SystemExit) as exc:
@@ -1091,9 +1091,9 @@ def test_nonfinite_learner_state_is_rolled_back_for_that_seed_only(runs, monkeyp
 
 
 def test_soak_repeats_give_the_same_numbers_in_bounded_memory(runs, tmp_path, capsys):
-    """experiments.soak, small: the smoke study twice in one process (its programs already compiled by the
+    """experiments.reliability.soak, small: the smoke study twice in one process (its programs already compiled by the
     fixture): the same numbers and no memory growth beyond the bound; bad input refused before any work."""
-    from experiments import soak
+    from experiments.reliability import soak
 
     report = soak.main(["--method", "ppo", "--tasks", "0,1", "--seeds", "1,2", "--repeats", "2",
                         "--out", str(tmp_path / "soak.json")])
@@ -1108,8 +1108,8 @@ def test_soak_repeats_give_the_same_numbers_in_bounded_memory(runs, tmp_path, ca
 
 
 def test_kill_resume_classifies_where_a_kill_landed_and_refuses_bad_input(tmp_path, capsys):
-    """experiments.kill_resume's bookkeeping (the kills themselves: its own run, docs/RELIABILITY.md)."""
-    from experiments import kill_resume
+    """experiments.reliability.kill_resume's bookkeeping (the kills themselves: its own run, docs/RELIABILITY.md)."""
+    from experiments.reliability import kill_resume
 
     ck = tmp_path / "study" / "checkpoints"
     ck.mkdir(parents=True)
@@ -1191,7 +1191,7 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
         assert alternating["curves"][2]["reward"][s][:2] == plain["curves"][2]["reward"][s][:2]
     assert any(alternating["curves"][2]["reward"][s][2] != plain["curves"][2]["reward"][s][2] for s in range(2))
     # The probe of such a study: restart 1 of task 2 (the reset start, attempt 1's keys) repeats its chunk.
-    from experiments import probe_task_start
+    from experiments.probes import task_start as probe_task_start
 
     probe = probe_task_start.main([str(tmp_path / "alternating"), "--after-task", "1", "--task-start",
                                    "previous-output-reset", "--attempts", "1", "--chunks", "1"])

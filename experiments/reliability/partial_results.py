@@ -1,6 +1,6 @@
 """Write the outputs of a study's finished tasks when the study itself did not finish (stopped or killed).
 
-    python -m experiments.partial_results RUN_DIR [--out DIR]
+    python -m experiments.reliability.partial_results RUN_DIR [--out DIR]
 
 Reads RUN_DIR's study.json and its last finished checkpoint's progress file and writes, into ``--out``
 (default RUN_DIR), the results.json / curves.csv / plots that ``run_cl`` writes at the end, restricted to the

@@ -1,6 +1,6 @@
 """Training throughput: env against full training, the iteration's split, compiles, seeds, and brax's PPO.
 
-    python -m experiments.bench_train [--preset cpu] [--method hnppo] [--repeats 3] [--brax-steps 1179648]
+    python -m experiments.bench.train [--preset cpu] [--method hnppo] [--repeats 3] [--brax-steps 1179648]
 
 The config is the one ``python -m experiments.run_cl --preset P --method M`` trains (the same
 ``build_parser``/``build_config``, with the same overrides), and the programs are run_cl's own builders
@@ -99,7 +99,7 @@ BACKEND_COMPILE = COMPILE_EVENTS[2]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.bench.train", description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="cpu", help=f"one of {', '.join(PRESETS)} (default cpu)")
     p.add_argument("--method", default="hnppo", help=f"one of {', '.join(run_cl.METHOD_CHOICES)} (default hnppo)")
     for flag in ("--num-envs", "--rollout-steps", "--epochs", "--minibatches", "--eval-every", "--eval-worlds"):

@@ -1,6 +1,6 @@
 """Soak: the same smoke-sized study, many seeds vmapped, repeated in one process; memory and numbers checked.
 
-    python -m experiments.soak [--method hnppo] [--tasks 0-5] [--seeds 1,2,...,8] [--repeats 3] [--bound-mb 64]
+    python -m experiments.reliability.soak [--method hnppo] [--tasks 0-5] [--seeds 1,2,...,8] [--repeats 3] [--bound-mb 64]
                                [--out report.json]
 
 Runs ``hnppo_jax.study.run_study`` (no folder) ``--repeats`` times and reads the process's resident memory
@@ -35,7 +35,7 @@ def rss_mb() -> float:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.soak", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.reliability.soak", description=__doc__.splitlines()[0])
     p.add_argument("--method", default="hnppo", choices=("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc"))
     p.add_argument("--tasks", default="0-5")
     p.add_argument("--seeds", default="1,2,3,4,5,6,7,8")

@@ -1,6 +1,6 @@
 """When does a seed find a door? Discovery times and the per-window hazard, from run folders' curves.
 
-    python -m experiments.discovery docs/runs/hnppo-0-5-3s docs/runs/hnppo-gated01-0-5-3s ... [--tasks 2-5]
+    python -m experiments.probes.discovery docs/runs/hnppo-0-5-3s docs/runs/hnppo-gated01-0-5-3s ... [--tasks 2-5]
         [--level 0.5] [--window 6] [--check-at F [--check-below P]] [--out FILE]
 
 An *attempt* is one seed's training on one task from one start: the whole task, or, in a study with stall
@@ -83,7 +83,7 @@ def early_check(items: list[dict], at: int, below: float) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.discovery", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.probes.discovery", description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", type=Path)
     p.add_argument("--tasks", type=parse_tasks, default=(2, 3, 4, 5), help="task ids, '2-5' or '2,3' (default 2-5)")
     p.add_argument("--level", type=float, default=0.5, help="the held-out success that counts as found")

@@ -1,6 +1,6 @@
 """Env throughput: the vmapped MJX env against MuJoCo C on the same model, timestep and substeps.
 
-    python -m experiments.bench_env [--batches 64,128,256,1024] [--train-batch 128] [--steps 16] [--repeats 3]
+    python -m experiments.bench.env [--batches 64,128,256,1024] [--train-batch 128] [--steps 16] [--repeats 3]
 
 MJX: `jax.vmap(env.step)` inside a jitted `lax.scan` of `--steps` policy steps with random actions, each env
 on its own world (its task cycling through the six). MuJoCo C: `mujoco.rollout` with 2 threads over per-env

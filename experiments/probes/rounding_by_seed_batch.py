@@ -1,6 +1,6 @@
 """How much a seed's numbers move when it shares its program with other seeds (one device, no sharding).
 
-    python -m experiments.rounding_by_seed_batch [--method ppo] [--tasks 0,1] [--out-root /tmp/rounding]
+    python -m experiments.probes.rounding_by_seed_batch [--method ppo] [--tasks 0,1] [--out-root /tmp/rounding]
 
 Runs the smoke study twice on one device, with seeds 1,2 and with seeds 1,2,3,4, and prints the largest
 difference between seeds 1 and 2's evaluation distances and train rewards in the two runs. A different
@@ -16,7 +16,7 @@ from pathlib import Path
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.rounding_by_seed_batch", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.probes.rounding_by_seed_batch", description=__doc__.splitlines()[0])
     p.add_argument("--method", default="ppo", choices=("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc"))
     p.add_argument("--tasks", default="0,1")
     p.add_argument("--out-root", type=Path, default=None, help="where the two studies go (default: a temporary folder)")

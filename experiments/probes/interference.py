@@ -1,6 +1,6 @@
 """How far one HN-PPO step on the current task moves the earlier tasks' generated networks, per update rule.
 
-    python -m experiments.probe_interference [--steps 5] [--task 2]
+    python -m experiments.probes.interference [--steps 5] [--task 2]
 
 The reference-sized hypernetwork (640-640, generated actor and critic), the ``bias`` init, task ``--task``
 with every earlier slot's embedding drawn N(0, 1) and its targets recorded, and ``--steps`` update steps on

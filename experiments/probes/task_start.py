@@ -1,6 +1,6 @@
 """Train a study's next task from one of its checkpoints with a chosen HN-PPO task start, and print the curve.
 
-    python -m experiments.probe_task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4]
+    python -m experiments.probes.task_start RUN_DIR --after-task 1 --task-start previous [--chunks 4]
                                            [--mean-bound-coef C] [--noise-correlation RHO] [--ent-coef C]
                                            [--attempts 0,1,2] [--task T] [--out F]
 

@@ -1,6 +1,6 @@
 """Seeds sharded over devices: training speed of one study with its seeds on 1 device against D devices.
 
-    python -m experiments.bench_scaling [--method ppo] [--preset cpu] [--seeds 1,2,3,4] [--devices 1,2]
+    python -m experiments.bench.scaling [--method ppo] [--preset cpu] [--seeds 1,2,3,4] [--devices 1,2]
                                         [--chunks 3] [--out report.json]
 
 For each device count a fresh Python process (XLA reads ``--xla_force_host_platform_device_count`` only at
@@ -39,7 +39,7 @@ def _parse_counts(text: str) -> tuple[int, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_scaling", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.bench.scaling", description=__doc__.splitlines()[0])
     p.add_argument("--method", default="ppo", choices=("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc"))
     p.add_argument("--preset", default="cpu")
     p.add_argument("--seeds", default="1,2,3,4")
@@ -94,7 +94,7 @@ def main(argv=None) -> dict:
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={max(args.devices)}"}
     layouts = []
     for d in args.devices:
-        cmd = [sys.executable, "-m", "experiments.bench_scaling", "--method", args.method, "--preset", args.preset,
+        cmd = [sys.executable, "-m", "experiments.bench.scaling", "--method", args.method, "--preset", args.preset,
                "--seeds", args.seeds, "--chunks", str(args.chunks), "--child", str(d)]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
         if proc.returncode:

@@ -1,7 +1,7 @@
 """Random-action throughput of the Gymnasium vector env against DoorEnv's own batched step, at one batch
 size on the MuJoCo C backend, measured in the same run.
 
-    python -m experiments.bench_gym [--num-envs 128] [--steps 256] [--repeats 5]
+    python -m experiments.bench.gym [--num-envs 128] [--steps 256] [--repeats 5]
 
 Prints, per repeat, policy steps/s of ``door_mjx.gym.DoorVectorEnv.step`` (actions drawn on the host, as a
 Gymnasium user's loop does) and of a jitted ``vmap(DoorEnv.auto_reset_step)`` called from the host on the

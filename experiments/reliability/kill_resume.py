@@ -1,6 +1,6 @@
 """Kill a smoke study at many points with SIGKILL, resume it each time, and check the numbers.
 
-    python -m experiments.kill_resume --kills 20 --out runs/kill-resume [--method hnppo] [--seed 0]
+    python -m experiments.reliability.kill_resume --kills 20 --out runs/kill-resume [--method hnppo] [--seed 0]
 
 First one uninterrupted study (the reference, and its duration T). Then ``--kills`` trials, each in a fresh
 folder: start ``experiments.run_cl``, SIGKILL it at one point, then ``--resume`` (unkilled) to the end, and
@@ -47,7 +47,7 @@ def _is_temporary(p: Path) -> bool:
 
 
 def _study_cmd(args, folder: Path, resume: bool) -> list[str]:
-    cmd = [sys.executable, "-c", "from experiments.kill_resume import child; child()", "--method", args.method,
+    cmd = [sys.executable, "-c", "from experiments.reliability.kill_resume import child; child()", "--method", args.method,
            "--tasks", args.tasks, "--seeds", args.seeds, "--preset", "smoke", "--quiet",
            "--compile-cache", str(args.out / "compile-cache"), "--out", str(folder)]
     return cmd + (["--resume"] if resume else [])
@@ -143,7 +143,7 @@ def kill_once(args, folder: Path, mode: str, at: float, nth_write: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m experiments.kill_resume", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.reliability.kill_resume", description=__doc__.splitlines()[0])
     p.add_argument("--kills", type=int_at_least("--kills", 1), default=20)
     p.add_argument("--out", type=Path, required=True, help="a new or empty folder for the trials and report.json")
     p.add_argument("--method", default="hnppo", choices=("ppo", "ppo-finetune", "hnppo-fresh", "hnppo", "hnppo-fc"))

@@ -1,7 +1,7 @@
 """A CleanRL-style PPO loop on the Gymnasium vector env: the shape of code most RL users already run,
 driving ``door_mjx.gym.DoorVectorEnv`` through nothing but the Gymnasium API.
 
-    python -m experiments.gym_ppo --task 0 --num-envs 64 --num-steps 128 --updates 20
+    python -m experiments.probes.gym_ppo --task 0 --num-envs 64 --num-steps 128 --updates 20
 
 One file, one loop (as CleanRL's ``ppo_continuous_action.py``): collect ``num_steps`` vector steps with the
 current policy, compute GAE on the host-side batch (an episode end is a time limit: bootstrapped with the

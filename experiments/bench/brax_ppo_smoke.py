@@ -1,6 +1,6 @@
 """Check that brax's own PPO (brax.training.agents.ppo.train) trains the door env end to end.
 
-    python -m experiments.brax_ppo_smoke [--task 0] [--steps 2048] [--backend mjx]
+    python -m experiments.bench.brax_ppo_smoke [--task 0] [--steps 2048] [--backend mjx]
 
 A tiny budget: it proves the adapter (door_mjx.brax_env.BraxDoorEnv) and the jax>=0.10 shim
 (door_mjx.brax_compat) work, not that brax learns in 2k steps. The last line is a JSON object.

@@ -1,6 +1,6 @@
 """Proof that the doors can be opened: the privileged scripted opener on held-out evaluation worlds.
 
-    python -m experiments.scripted_open --worlds 100
+    python -m experiments.probes.scripted_open --worlds 100
 
 Prints the success rate per task; the last line is a JSON object {"success": {"0": rate, ...}, "worlds": N}.
 """

@@ -1,0 +1,1 @@
+"""Research probes: one question each, answered from a study's checkpoints or curves (docs/LOG.md)."""
