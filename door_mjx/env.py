@@ -4,7 +4,7 @@ Each env carries its own world (`WorldParams`) in its state; the mjx.Model it st
 that world's fields written in (scene.apply_world_mjx), so a vmapped batch of envs is a batch of models
 that differ only in data. The task id is data too: one compiled program serves all six tasks.
 
-Semantics follow the reference (SPEC section 2): a floating hook with 6 motors, a 15-dim observation, the
+Semantics follow the reference (docs/REFERENCE.md, section 2): a floating hook with 6 motors, a 15-dim observation, the
 DoorGym reward terms, 0.08 s per policy step, 128 policy steps per episode, success when the door has
 reached |angle| >= 0.2 rad at any policy step. The reference computes each env step's reward from the state
 before that step and keeps only the last of the 4 repeated env steps; here the reward is read at the same

@@ -2,7 +2,7 @@
 
 A world is a deterministic function of (task, world index, base seed): `sample_world(task, index, seed)`.
 Training draws indices in [0, worlds_per_task); evaluation uses a disjoint, held-out pool (see
-`eval_world_index`). Ranges follow the reference scene (SPEC section 2); the handle shape (grip, stem, plate)
+`eval_world_index`). Ranges follow the reference scene (docs/REFERENCE.md, section 2); the handle shape (grip, stem, plate)
 stands in for the reference's 3000 knob meshes per type, which are not available.
 """
 

@@ -39,8 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="task position K of the checkpoint (default: the last finished)")
     p.add_argument("--steps", type=int_at_least("--steps", 1), default=None,
                    help="policy steps to play (default: the episode length)")
-    p.add_argument("--width", type=int_at_least("--width", 16), default=480)
-    p.add_argument("--height", type=int_at_least("--height", 16), default=360)
+    p.add_argument("--width", type=int_at_least("--width", 16), default=480, help="frame width in pixels (default 480)")
+    p.add_argument("--height", type=int_at_least("--height", 16), default=360, help="frame height in pixels (default 360)")
     p.add_argument("--fps", type=int_at_least("--fps", 1), default=None,
                    help="frames per second (default: real time, one frame per policy step)")
     p.add_argument("--out", type=Path, required=True, help="door.gif or door.mp4")

@@ -5,7 +5,7 @@
 
 Tables: the runs (method, tasks, seeds, preset, env steps, wall time); after-training success per task and
 method (R[i][i], mean over seeds); A / FT / BWT+ / REM as mean +- SEM over seeds, next to the paper's
-numbers (SPEC section 5, mean over 3 seeds); the new-agent-per-task methods under both readings of R; the
+numbers (docs/REFERENCE.md, section 5, mean over 3 seeds); the new-agent-per-task methods under both readings of R; the
 paper's findings checked; where our six-task runs and the paper's table part; the R matrices.
 ``--notes`` appends a hand-written markdown file (the why behind the numbers) after the generated tables.
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from hnppo_jax.metrics import aggregate_metrics, cl_metrics, own_agent_matrix
 
-# The seed paper's Table (SPEC section 5): mean over 3 seeds; None where the paper gives no number.
+# The seed paper's Table (docs/REFERENCE.md, section 5): mean over 3 seeds; None where the paper gives no number.
 PAPER = {
     "ppo": {"after": 0.71, "accuracy": 0.24, "forward_transfer": 0.10, "bwt_plus": 0.00, "remembering": 0.29,
             "per_task": [1.00, 1.00, 0.32, 0.32, 0.96, 0.63]},
@@ -166,7 +166,7 @@ def pace_table(runs: list[dict], level: float = 0.9) -> list[str]:
     return lines
 
 
-# The paper's qualitative findings (SPEC section 5), each checked on every run of the methods it names.
+# The paper's qualitative findings (docs/REFERENCE.md, section 5), each checked on every run of the methods it names.
 # (claim, label, metric, test on our mean, the paper's figure it rests on, which reading of R: "metrics" as
 # recorded, "own_metrics" each earlier task scored with its own agent, "current_metrics" with the current one)
 FINDINGS = (
@@ -562,8 +562,8 @@ def r_matrix_path(path: Path) -> Path:
     return path.with_name(path.stem + "_R" + path.suffix)
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders holding results.json")
     p.add_argument("--out", type=Path, default=None, help="write the markdown here (default: print it)")
     p.add_argument("--plot", type=Path, default=None,
@@ -571,6 +571,11 @@ def main(argv=None):
     p.add_argument("--title", default="Results", help="the page's heading (default: Results)")
     p.add_argument("--notes", type=Path, default=None,
                    help="a markdown file appended after the generated tables (hand-written reading of them)")
+    return p
+
+
+def main(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
     if args.out is not None and args.out.exists() and args.out.is_dir():
         p.error(f"--out {args.out} is a directory; name the markdown file to write")

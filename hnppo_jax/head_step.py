@@ -5,7 +5,7 @@ on one task is the rank-one ``h_T (x) g`` (``h_T``: the task's last hidden featu
 per-entry normalization turns that into about ``sign(h_T) (x) sign(g)``: a step that moves every task whose
 features share ``h_T``'s support by as much as it moves task T (all of them, since ReLU features are
 non-negative), at a pace set by ``||h||_1`` rather than by the configured rate. The output regularizer then
-spends each step pulling the earlier tasks back (SPEC section 7; issue "HN-PPO learns every door at plain
+spends each step pulling the earlier tasks back (docs/REFERENCE.md, section 7; issue "HN-PPO learns every door at plain
 PPO's pace").
 
 What. The generated network is the head's linear function of the features, ``out_s = h_s K + b`` for every

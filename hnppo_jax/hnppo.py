@@ -1,6 +1,6 @@
 """The HN-PPO agent: state, task start, and the per-minibatch update in the reference order.
 
-Per minibatch (SPEC section 3, steps 1-6):
+Per minibatch (docs/REFERENCE.md, section 3, steps 1-6):
   1. loss and gradient over (theta, current embedding row, fresh critic if used);
   2. clip by ONE joint global norm over all of them (``max_grad_norm``, 1e-4 in the paper);
   3. step the embedding's Adam with its part;
@@ -265,8 +265,8 @@ def paced_rates(theta: Params, pace: float, spec: HypernetSpec, key: jax.Array |
     number by ``head_bias_lr + head_lr * ||h||_1`` (h: the last hidden features, >= 0 after ReLU; the
     kernel's per-entry steps all share the sign of the output's gradient). Half the pace goes to each:
     ``head_bias_lr = pace / 2``, ``head_lr = pace / (2 E||h||_1)`` over N(0, 1) embeddings. A hidden-layer
-    step moves every generated number together along at most ``hidden[-1]`` directions (SPEC section 7), so
-    it gets ``pace * 1e-4``; the embedding ``pace / 10`` (SPEC's measured probe: 1e-7 and 1e-4 at pace 1e-3).
+    step moves every generated number together along at most ``hidden[-1]`` directions (docs/REFERENCE.md, section 7), so
+    it gets ``pace * 1e-4``; the embedding ``pace / 10`` (the probe of docs/REFERENCE.md section 7: 1e-7 and 1e-4 at pace 1e-3).
     """
     key = jax.random.PRNGKey(0) if key is None else key
     h = last_hidden(theta, jax.random.normal(key, (n_probe, spec.embedding_dim), jnp.float32))

@@ -8,7 +8,7 @@ Initializations (``HNET_INITS``, :func:`hypernet_init`'s ``init``):
 
 - ``torch`` (the reference): every weight and bias U(-1/sqrt(fan_in), +1/sqrt(fan_in)), PyTorch's
   ``nn.Linear`` default. The generated weights then have about the same spread (~0.1) whatever the target
-  layer's fan-in, and the policy's mean layer is far from PPO's near-zero start (SPEC section 7).
+  layer's fan-in, and the policy's mean layer is far from PPO's near-zero start (docs/REFERENCE.md, section 7).
 - ``bias`` (Beck et al., CoRL 2022, "Bias-HyperInit"): hidden layers as ``torch``, head kernel 0 and head bias
   = the flat PPO init of the target networks (``networks.init_actor`` / ``init_critic``: orthogonal, mean
   layer gain 0.01), so every embedding starts at exactly PPO's own initial actor and critic.

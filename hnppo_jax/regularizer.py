@@ -1,4 +1,4 @@
-"""The lookahead output regularizer of HN-PPO (reference form; SPEC section 3, step 5).
+"""The lookahead output regularizer of HN-PPO (reference form; docs/REFERENCE.md section 3, step 5).
 
     L_reg = beta * (1/T) * sum_{t<T} || Theta_t - h(e_t, theta + dTheta) ||^2
 
