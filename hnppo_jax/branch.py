@@ -7,9 +7,8 @@ per-task budgets) therefore reproduces the finished one's first K + 1 tasks numb
 protocol makes the same decisions on them. This module
 checks that on the recorded training curves (:func:`replay_schedule`) and, when it holds, seeds the new
 study's folder with the old one's checkpoints up to K (:func:`branch_study`), so ``run_study(resume=True)``
-goes on from task K + 1. Why: the six-task studies spend 12-70 minutes on tasks whose numbers an earlier
-study already holds (docs/runs: tasks 0-1 are the same in every study with the same HN-PPO config), and the
-open questions are about the later tasks' schedule.
+goes on from task K + 1. Why: a study that changes only the later tasks' schedule need not train the
+earlier tasks again (docs/DECISIONS.md, "Branches").
 
 Host-only (json, shutil): nothing here imports jax.
 """

@@ -59,7 +59,7 @@ class HNPPOConfig:
     ``generated_critic=True`` is HN-PPO (the hypernetwork generates actor and critic); ``False`` is HN-PPO+fc
     (a fresh plain critic per task). ``embedding_lr``/``critic_lr`` default to ``lr``. ``head_lr`` is the
     learning rate of the hypernetwork's output layer only (default ``lr``, the reference: one rate for all
-    of theta); with plain Adam a step of the 640x640 hidden layer moves every generated weight ~40x more
+    of theta); with plain Adam a step of a wide hidden layer moves every generated weight many times more
     than the same step of the head, so a separate head rate lets the two move the outputs comparably.
     ``lookahead=False``
     drops step 4 (dTheta = 0), an ablation, not the reference.
@@ -73,43 +73,25 @@ class HNPPOConfig:
     which the solve drives to ~0), and beta = 0, the paper's regularizer-free ablation, holds none: the
     solve realizes the current task's step alone and the earlier tasks' outputs move with the shared head,
     as they would without the regularizer. Under either rule, a start other than ``drawn`` at beta = 0
-    holds none either (``_start_at_previous``). (Before this, the output rule held them at any beta, so an
-    output-rule study at beta = 0 recorded earlier trained as hnppo-fc did: do not resume one.)
+    holds none either (``_start_at_previous``; docs/DECISIONS.md, "beta = 0 under the output rule").
 
     ``task_start``: where a new task's generated network starts. ``drawn`` (the reference): wherever the
-    hypernetwork maps the new N(0, 1) embedding (after training, a blend of the earlier tasks' weights that
-    need not behave like any of them). ``previous``: exactly the previous task's generated network (as
-    fine-tuning starts), set by one head solve at task start that holds every earlier task at its target.
-    ``previous-output-reset``: the same, but the actor's output layer (mean weight and bias, log-std) back
-    at PPO's init, so the new task keeps the previous task's features and critic but not its motor bias
-    (the last-layer reset of Nikishin et al. 2022, "The Primacy Bias in Deep RL"). Why: after the pull
-    doors, policies started at the previous network keep pulling on the push doors (x-slide mean +1.7 to
-    +2.1, past the action box, docs/RESULTS.md), where the door only opens when pushed.
-    ``previous-shrink-perturb``: the previous task's actor shrunk toward a fresh PPO init,
-    ``start_keep * previous + (1 - start_keep) * init`` with a new init draw per task (every actor number:
-    hidden layers, mean layer, log-std), the warm start of Ash & Adams 2020 ("On Warm-Starting Neural
-    Network Training", their shrink-and-perturb in its interpolation form). Why: the lever doors' misses
-    are the start network's, not the rollout noise's: from a seed's task-1 network, four key draws found
-    the first lever-pull door 4/4 for two seeds and 0/4 for the third, and that seed's task-0 network
-    missed it too (docs/runs/probe-attempts); the output reset keeps every hidden feature and found it in
-    3/9. This start moves every layer part of the way back, keeping the direction of the previous network.
-    ``transfer-gated``: per seed, ``previous`` when the previous task's network already opens the new task
-    (its deterministic success on ``transfer_worlds`` fresh training-distribution worlds of the new task is
-    at least ``transfer_threshold``), else ``previous-output-reset``. Why: each of the two wins where the
-    other loses (six-task studies, docs/RESULTS.md): the kept network opens task 1 after task 0 in 0.26M
-    steps where the reset needs 0.79M, and one seed's task-2 network opened task 3 at 0.85 before any
-    training and lost it after the reset; the reset alone learns the push doors. The trainer measures the
-    success (it needs the env) and passes the decision to :func:`start_task`; ``state.start_transfer``
-    records the measured success (-1 at the first task).
+    hypernetwork maps the new N(0, 1) embedding. ``previous``: exactly the previous task's generated network
+    (as fine-tuning starts), set by one head solve that holds every earlier task at its target.
+    ``previous-output-reset``: the same with the actor's output layer (mean weight and bias, log-std) back at
+    PPO's init (the last-layer reset of Nikishin et al. 2022). ``previous-shrink-perturb``: the previous
+    actor shrunk toward a fresh PPO init, ``start_keep * previous + (1 - start_keep) * init``, a new draw per
+    task (Ash & Adams 2020). ``transfer-gated``: per seed, ``previous`` when the previous task's network
+    already opens the new task (deterministic success on ``transfer_worlds`` fresh training worlds of it at
+    least ``transfer_threshold``), else ``previous-output-reset``; the trainer measures that success and
+    passes it to :func:`start_task`, and ``state.start_transfer`` records it (-1 at the first task).
+    Why each start: docs/DECISIONS.md, "Task starts".
 
     ``critic_start`` (the generated critic at a new task, with a task start other than ``drawn``):
-    ``previous`` (the default) starts it where the actor starts, at the previous task's critic; ``reset``
-    writes PPO's initial critic (orthogonal, gain sqrt(2)) into the new task's slot by the same head solve,
-    the generated counterpart of HN-PPO+fc's fresh critic. Why: the previous task's value function predicts
-    that task's returns; on a new door its errors are the advantages of the first updates, a bias a fresh
-    critic does not have (the loss of plasticity in carried value functions: Nikishin et al. 2022, Lyle
-    et al. 2022). With ``transfer-gated`` the critic is reset whichever way the gate goes. Measured in the
-    README's "Results so far" (``docs/runs/hnppo-critic-0-5-3s``).
+    ``previous`` (the default) starts it at the previous task's critic; ``reset`` writes PPO's initial critic
+    (orthogonal, gain sqrt(2)) into the new task's slot by the same head solve, the generated counterpart of
+    HN-PPO+fc's fresh critic; with ``transfer-gated`` it is reset whichever way the gate goes. Why:
+    docs/DECISIONS.md, "The critic reset".
     """
 
     network: NetworkSpec = NetworkSpec()

@@ -28,11 +28,9 @@ class PPOLossConfig:
     ``normalize_advantages``: normalize the advantages inside the loss (per minibatch). The reference
     normalizes over the whole rollout instead (do that with :func:`normalize_advantages` before batching).
     ``mean_bound_coef``: adds ``mean_bound_coef * mean(relu(|mu| - 1)^2)``, a penalty on the Gaussian mean
-    ``mu`` outside the env's action box [-1, 1] (0: off, the exact loss above). Why: the env clips actions
-    to the box, so once ``mu`` drifts past it most draws are clipped to the same bound, the env sees no
-    variation on that axis and the policy gradient loses the signal that would bring it back (measured on
-    the lever doors: failing policies push at a mean of -0.9..-1.6 on the x slide, where pulling opens the
-    door; see docs/RESULTS.md).
+    ``mu`` outside the env's action box [-1, 1] (0: off, the exact loss above). The env clips actions to the
+    box, so a mean past it makes most draws the same bound and the gradient that would bring it back
+    vanishes; docs/DECISIONS.md, "Keeping the mean inside the action box".
     """
 
     clip_eps: float = 0.2

@@ -100,7 +100,7 @@ def test_committed_studies_name_the_protocol_they_ran():
     want = {"ppo-144-0-5-3s": "paper", "ppo-finetune-0-5-3s": "paper", "hnppo-fresh-0-5-3s": "paper",
             "hnppo-0-5-3s": "paper", "hnppo-fc-0-5-3s": "paper", "hnppo-fc-window-0-5-3s": "adaptive",
             "hnppo-fc-beta0-0-5-3s": "adaptive", "hnppo-alternate-0-5-3s": "custom",
-            "hnppo-critic-0-5-3s": "custom"}
+            "archive/hnppo-critic-0-5-3s": "custom"}
     for folder, name in want.items():
         config = config_from_study(json.loads((RUNS / folder / "study.json").read_text()))
         assert config.protocol.name == name, folder

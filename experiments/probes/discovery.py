@@ -1,6 +1,6 @@
 """When does a seed find a door? Discovery times and the per-window hazard, from run folders' curves.
 
-    python -m experiments.probes.discovery docs/runs/hnppo-0-5-3s docs/runs/hnppo-gated01-0-5-3s ... [--tasks 2-5]
+    python -m experiments.probes.discovery docs/runs/hnppo-0-5-3s docs/runs/archive/hnppo-gated01-0-5-3s ... [--tasks 2-5]
         [--level 0.5] [--window 6] [--check-at F [--check-below P]] [--out FILE]
 
 An *attempt* is one seed's training on one task from one start: the whole task, or, in a study with stall
