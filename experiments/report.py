@@ -506,55 +506,34 @@ def render(runs: list[dict], title: str = "Results", notes: str | None = None, c
 def plot_curves(runs: list[dict], path: Path) -> None:
     """One panel per run of two or more tasks (all runs if none has): each task's eval success (mean over
     seeds, a band of +- SEM), tasks in sequence, the task boundaries marked. Beside it, ``<path>_R.png``: the
-    mean R matrix of each multi-task run, side by side."""
-    import matplotlib
+    mean R matrix of each multi-task run, side by side (both drawn by :mod:`hnppo_jax.plots`)."""
     import numpy as np
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from hnppo_jax import plots
 
+    plt = plots.pyplot()
     multi = [r for r in runs if len(r["tasks"]) > 1]
     runs = multi or runs
 
     fig, axes = plt.subplots(len(runs), 1, figsize=(8, 2.2 * len(runs) + 0.6), squeeze=False)
     for ax, r in zip(axes[:, 0], runs):
-        offset = 0
-        for c in r.get("curves", []):
-            steps = offset + np.asarray(c["env_steps"], np.float64)
-            y = np.asarray(c["success"], np.float64)  # [seeds, points]
-            mean, sem = y.mean(0), y.std(0) / np.sqrt(y.shape[0])
-            color = f"C{c['task'] % 10}"
-            ax.plot(steps / 1e6, mean, color=color, lw=1.6, label=f"task {c['task']}")
-            ax.fill_between(steps / 1e6, mean - sem, mean + sem, color=color, alpha=0.25, lw=0)
-            offset = steps[-1] if len(steps) else offset
-            ax.axvline(offset / 1e6, color="k", lw=0.5, alpha=0.3)
+        plots.draw_curves(ax, r.get("curves", []), scale=1e6)
         ax.set_title(f"{r['label']} `{r['folder']}` ({len(r['seeds'])} seed{'s' if len(r['seeds']) > 1 else ''})",
                      fontsize=8)
-        ax.set_ylim(-0.02, 1.02)
         ax.set_ylabel("eval success", fontsize=8)
-        ax.legend(fontsize=6, ncol=6, loc="lower right")
     axes[-1, 0].set_xlabel("policy steps per seed (millions), tasks in sequence")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    plots.save_figure(fig, path, dpi=100)
     plt.close(fig)
     if not multi:
         return
     fig, axes = plt.subplots(1, len(multi), figsize=(3.2 * len(multi), 3.2), squeeze=False)
     for ax, r in zip(axes[0], multi):
-        m = np.asarray(_seed_mean(r["accuracy_matrix"]), np.float64)
-        ax.imshow(m, vmin=0, vmax=1, cmap="viridis")
-        for i in range(m.shape[0]):
-            for j in range(m.shape[1]):
-                ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=6,
-                        color="w" if m[i, j] < 0.5 else "k")
-        ticks = [str(t) for t in r["tasks"]]
-        ax.set_xticks(range(len(ticks)), ticks, fontsize=7)
-        ax.set_yticks(range(len(ticks)), ticks, fontsize=7)
+        plots.draw_r_matrix(ax, np.asarray(_seed_mean(r["accuracy_matrix"]), np.float64), r["tasks"])
         ax.set_title(f"{r['label']}\n{r['folder']}", fontsize=7)
-        ax.set_xlabel("evaluated task", fontsize=7)
     axes[0, 0].set_ylabel("after training task", fontsize=7)
     fig.tight_layout()
-    fig.savefig(r_matrix_path(path), dpi=100)
+    plots.save_figure(fig, r_matrix_path(path), dpi=100)
     plt.close(fig)
 
 

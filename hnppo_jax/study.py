@@ -339,7 +339,9 @@ def write_outputs(out: Path, record: dict, config, method: str, tasks, seeds, pr
         os.replace(tmp, out / "curves.csv")
     finally:
         tmp.unlink(missing_ok=True)
-    _plots(out, method, list(tasks), seeds, progress, R)
+    from hnppo_jax.plots import study_figures
+
+    study_figures(out, method, list(tasks), seeds, progress["curves"], R)
     return results
 
 
@@ -362,15 +364,6 @@ def _atomic_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
         tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _save_figure(fig, path: Path) -> None:
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    try:
-        fig.savefig(tmp, dpi=110)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -408,43 +401,6 @@ def _remove_partial_checkpoint(path: Path) -> None:
     _remove_stale_temporaries(path.parent.parent)
     if path.is_dir() and not progress_path(path).is_file():
         shutil.rmtree(path, ignore_errors=True)
-
-
-def _plots(out: Path, method: str, tasks, seeds, progress, R) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    offset = 0
-    for c in progress["curves"]:
-        x = offset + np.asarray(c["env_steps"])
-        y = np.asarray(c["success"])  # [seeds, points]
-        for s in range(y.shape[0]):
-            ax.plot(x, y[s], color=f"C{c['position'] % 10}", alpha=0.35, lw=1)
-        ax.plot(x, y.mean(0), color=f"C{c['position'] % 10}", lw=2, label=f"task {c['task']}")
-        offset = x[-1]
-        ax.axvline(offset, color="k", lw=0.5, alpha=0.3)
-    ax.set_xlabel("policy steps"); ax.set_ylabel("eval success rate"); ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"{method}: learning curves (seeds {','.join(map(str, seeds))})")
-    ax.legend(fontsize=7, ncol=3)
-    fig.tight_layout(); _save_figure(fig, out / "curves.png"); plt.close(fig)
-
-    M = R.mean(0)
-    fig, ax = plt.subplots(figsize=(4, 3.5))
-    im = ax.imshow(M, vmin=0, vmax=1, cmap="viridis")
-    for i in range(M.shape[0]):
-        for j in range(M.shape[1]):
-            ax.text(j, i, f"{M[i, j]:.2f}", ha="center", va="center", fontsize=7,
-                    color="w" if M[i, j] < 0.5 else "k")
-    ticks = [str(t) for t in tasks]
-    ax.set_xticks(range(len(ticks)), ticks); ax.set_yticks(range(len(ticks)), ticks)
-    ax.set_xlabel("evaluated task j"); ax.set_ylabel("after training task i")
-    ax.set_title(f"{method}: mean R")
-    fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout(); _save_figure(fig, out / "accuracy_matrix.png"); plt.close(fig)
-
 
 
 # --------------------------------------------------------------------------------------------- the study
@@ -488,6 +444,339 @@ def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: 
 
 
 
+@dataclasses.dataclass
+class StudyProgress:
+    """What a study has finished: one entry per finished task in each list, the policy steps per seed so far,
+    the wall time, and the study's identity. It is the checkpoint's progress file (:meth:`as_dict`) and the
+    input of :func:`build_results`."""
+
+    rows: list = dataclasses.field(default_factory=list)  # R's rows: [task][seed][task]
+    door_rows: list = dataclasses.field(default_factory=list)
+    dist_rows: list = dataclasses.field(default_factory=list)
+    curves: list = dataclasses.field(default_factory=list)  # one learning-curve record per task
+    env_steps: int = 0
+    nonfinite_updates: list = dataclasses.field(default_factory=list)
+    nonfinite_resets: list = dataclasses.field(default_factory=list)
+    nonfinite_rollbacks: list = dataclasses.field(default_factory=list)
+    start_transfer: list = dataclasses.field(default_factory=list)
+    restarts: list = dataclasses.field(default_factory=list)  # [task][seed]: chunks after which it restarted
+    task_chunks: list = dataclasses.field(default_factory=list)  # [task]: budget, chunks run, ended early
+    wall_time_s: float = 0.0
+    done_tasks: int = 0
+    study: dict | None = None
+
+    def as_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict, config, tasks, n_seeds: int) -> "StudyProgress":
+        """A checkpoint's progress, with the fields that checkpoints written before them lack filled in as
+        those studies ran (no rollbacks, no gate, no restarts, every task its whole budget)."""
+        d = dict(d)
+        done = d["done_tasks"]
+        d.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(done)])
+        d.setdefault("start_transfer", [None] * done)
+        d.setdefault("restarts", [[[] for _ in range(n_seeds)] for _ in range(done)])
+        d.setdefault("task_chunks", [_task_chunks(config, tasks[q], d["curves"][q]) for q in range(done)])
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclasses.dataclass
+class TaskOutcome:
+    """One task's training: the seeds' carry at its end, its learning curve and what happened on the way."""
+
+    carry: object
+    slot: int
+    curve: dict
+    transfer: list | None
+    nonfinite_updates: np.ndarray
+    nonfinite_resets: np.ndarray
+    rollbacks: np.ndarray
+    restarts: list
+    chunks_budget: int
+    ended_early: bool
+
+
+class _Study:
+    """The compiled pieces of one study and the stages that use them, in the order :func:`run_study` calls
+    them: :meth:`start_or_resume`, then per task :meth:`train_task`, :meth:`r_row` and :meth:`record_task`,
+    then :meth:`finish`."""
+
+    def __init__(self, config, tasks, seeds, out, *, resume, per_task_eval, record, label, log, on_progress,
+                 layout):
+        import jax.numpy as jnp
+
+        from hnppo_jax import train
+
+        if per_task_eval not in PER_TASK_EVAL:
+            raise ValueError(f"per_task_eval must be one of {PER_TASK_EVAL}, got {per_task_eval!r}")
+        tasks, seeds = tuple(int(t) for t in tasks), tuple(int(s) for s in seeds)
+        if not tasks or not seeds:
+            raise ValueError("run_study needs at least one task and one seed")
+        if resume and out is None:
+            raise ValueError("resume=True needs the study's folder (out)")
+        layout = layout if layout is not None and layout.sharded else None
+        if layout is not None:
+            layout.check(len(seeds))
+        self.config, self.tasks, self.seeds, self.layout = config, tasks, seeds, layout
+        self.out = None if out is None else Path(out)
+        self.per_task_eval = per_task_eval
+        self.label = label or config.method
+        self.log = log or (lambda line: None)
+        self.emit = on_progress or (lambda event: None)
+        self.record = record if record is not None else study_record(config, tasks, seeds, per_task_eval,
+                                                                     method=self.label)
+        self.seeds_arr = place(jnp.asarray(seeds, jnp.uint32), layout)
+        # On one device, called exactly as every other caller does: the lru caches then share one compile.
+        self.on = {} if layout is None else {"layout": layout}
+        # The task scheduling (restart, early end) shapes no program: every study shares the compiled programs.
+        self.progs = agent_programs(config.without_schedule(), **self.on)
+        self.protocol = config.protocol
+        # A stall restart begins with a task start of its own (the protocol's restart_start and restart_plan):
+        # per start, its config and programs, built when a restart first needs them.
+        self._start_programs = {config.task_start: (config, self.progs)}
+        self.chunk = chunk_program(config.program_key(), **self.on)
+        self.reset_envs = reset_program(config.env, config.num_envs, **self.on)
+        self.evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **self.on)
+        self.keep_finite = finite_guard_program()
+        self.writer = self.out is not None and is_writer()
+        self.fresh = config.method in train.FRESH_PER_TASK
+        self.total_steps = sum(config.updates_per_task[t] * config.batch_size for t in tasks)
+        self.rate = None  # the smoothed policy steps/s, for the ETA
+        self.t_start = time.time()
+
+    def programs_starting(self, start):
+        """The config and programs of a task start other than the study's (for a stall restart)."""
+        if start not in self._start_programs:
+            config = self.config
+            c = config.without_schedule()  # (its schedule's checks are of the study's own start)
+            if config.is_hn:
+                c = dataclasses.replace(c, hnppo=dataclasses.replace(c.hnppo, task_start=start))
+                self._start_programs[start] = (c, agent_programs(c, **self.on))
+            else:  # the fine-tuning agents take the start as an argument; a new agent per task has one
+                extra = {} if start == "fresh" else {"start": start}
+                self._start_programs[start] = (c, agent_programs(c, **self.on, **extra))
+        return self._start_programs[start]
+
+    # ---------------------------------------------------------------------------------------- start or resume
+
+    def start_or_resume(self, resume: bool):
+        """The agents, per-task actors and progress to go on from: fresh ones, or the last intact checkpoint's;
+        with a folder, study.json is written first (a folder holding it is a study)."""
+        agents = self.progs["init"](self.seeds_arr)
+        actors: dict[int, object] = {}
+        progress = StudyProgress()
+        found = (load_latest_intact(self.out, agents, self.progs["actor"](agents, 0), self.log, self.record)
+                 if resume else None)
+        if found is not None:
+            _, agents, actors, saved = found
+            agents, actors = place(agents, self.layout), place(actors, self.layout)
+            progress = StudyProgress.from_dict(saved, self.config, self.tasks, len(self.seeds))
+            self.log(f"[{self.label}] resuming {self.out} after task position {progress.done_tasks - 1}")
+        progress.study = self.record
+        if self.writer:
+            out = self.out
+            try:
+                if resume and out.is_dir():
+                    _remove_stale_temporaries(out)
+                out.mkdir(parents=True, exist_ok=True)
+                _atomic_text(out / "study.json", json.dumps(self.record, indent=1))
+                (out / "checkpoints").mkdir(exist_ok=True)
+            except OSError as exc:
+                raise _write_failed(exc, str(out / "study.json"), out) from exc
+        self.emit({"kind": "start", "env_steps": progress.env_steps, "resumed": found is not None,
+                   "rows": progress.rows})
+        self.t_start = time.time() - progress.wall_time_s
+        return agents, actors, progress
+
+    # ------------------------------------------------------------------------------------------- one task
+
+    def train_task(self, agents, pos: int, progress: StudyProgress) -> TaskOutcome:
+        """Task ``pos``: its start, then chunks of ``eval_every`` updates, each followed by an evaluation, the
+        non-finite guard, and the protocol's early end and stall restarts."""
+        config, protocol, seeds, label, log = self.config, self.protocol, self.seeds, self.label, self.log
+        n_seeds, task = len(seeds), self.tasks[pos]
+        carry, slot = begin_task(config, self.progs, self.reset_envs, self.seeds_arr, agents, pos, task)
+        transfer = getattr(carry.agent, "start_transfer", None)
+        transfer = None if transfer is None or pos == 0 else to_host(transfer).tolist()
+        if transfer is not None:
+            kept = [t >= config.hnppo.transfer_threshold for t in transfer]
+            log(f"[{label}] task {task} start: the previous network's success on it {np.round(transfer, 3).tolist()} "
+                f"(training worlds) -> {['kept' if k else 'output reset' for k in kept]}")
+        curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
+                 "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds],
+                 "train_success": [[] for _ in seeds], "reward": [[] for _ in seeds]}
+        nf_updates = np.zeros(n_seeds, np.int64)
+        nf_resets = np.zeros(n_seeds, np.float64)
+        rollbacks = np.zeros(n_seeds, np.int64)
+        good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
+        steps_task = 0
+        # From the record, so a resumed study gives each task the budget the uninterrupted one would.
+        n_chunks = config.chunks(task) + protocol.carried_chunks(config.chunks, self.tasks, progress.task_chunks)
+        ended_early = False
+        restarts: list[list[int]] = [[] for _ in seeds]
+        chunk_steps = config.eval_every * config.batch_size
+        for c in range(n_chunks):
+            t0 = time.time()
+            carry, m = self.chunk(carry, slot, task)
+            good, ok = self.keep_finite((carry.agent, carry.reward_norm), good)
+            ok = to_host(ok)
+            if not ok.all():
+                carry = carry.replace(agent=good[0], reward_norm=good[1])
+                rollbacks += ~ok
+                log(f"[{label}] task {task} chunk {c + 1}: non-finite learner state in seed(s) "
+                    f"{[seeds[i] for i in np.flatnonzero(~ok)]}; restored from before the chunk (nonfinite_rollbacks)")
+            ev = to_host(self.evaluate(self.progs["actor"](carry.agent, slot), task))
+            m = to_host(m)
+            dt = time.time() - t0
+            steps_task += chunk_steps
+            progress.env_steps += chunk_steps
+            nf_updates += np.asarray(m["nonfinite_updates"]).sum(1)
+            nf_resets += np.asarray(m["nonfinite_resets"]).sum(1) + np.asarray(ev["nonfinite_resets"])
+            curve["env_steps"].append(steps_task)
+            for s in range(n_seeds):
+                curve["success"][s].append(float(ev["success"][s]))
+                curve["door_angle"][s].append(float(ev["door_angle"][s]))
+                curve["distance"][s].append(float(ev["distance"][s]))
+                curve["train_success"][s].append(float(np.mean(m["train_success"][s])))
+                curve["reward"][s].append(float(np.mean(m["reward"][s])))
+            self._report_chunk(pos, c, n_chunks, dt, curve, ev, m, nf_updates, nf_resets, restarts, progress)
+            # Before the restart: a task that ends restarts no seed.
+            last = [curve["train_success"][s][-1] for s in range(n_seeds)]
+            if protocol.ends_task(c + 1, n_chunks, last):
+                ended_early = True
+                log(f"[{label}] task {task} chunk {c + 1}: training success >= {protocol.end_task_at} in every seed; "
+                    f"the task ends, {n_chunks - c - 1} chunks unspent"
+                    + (" (passed to the next task)" if protocol.carry_budget and pos + 1 < len(self.tasks) else ""))
+                break
+            stalled = np.asarray(protocol.stalled_seeds(c + 1, n_chunks, curve["train_success"]))
+            if stalled.any():
+                carry, good = self._restart(carry, good, stalled, agents, pos, c, restarts)
+        return TaskOutcome(carry=carry, slot=slot, curve=curve, transfer=transfer, nonfinite_updates=nf_updates,
+                           nonfinite_resets=nf_resets, rollbacks=rollbacks, restarts=restarts,
+                           chunks_budget=n_chunks, ended_early=ended_early)
+
+    def _report_chunk(self, pos, c, n_chunks, dt, curve, ev, m, nf_updates, nf_resets, restarts, progress):
+        """The chunk's event and log line (steps/s, success, ETA)."""
+        from door_mjx.tasks import TASKS
+
+        config, n_seeds, task = self.config, len(self.seeds), self.tasks[pos]
+        step_rate = n_seeds * config.eval_every * config.batch_size / dt
+        if c > 0 or self.rate is not None:  # the study's first chunk's time is mostly the compile's
+            self.rate = step_rate if self.rate is None else 0.7 * self.rate + 0.3 * step_rate
+        eta = "?" if self.rate is None else format_time((self.total_steps - progress.env_steps) * n_seeds / self.rate)
+        self.emit({"kind": "chunk", "task": task, "position": pos, "chunk": c + 1, "chunks": n_chunks,
+                   "env_steps": progress.env_steps, "total_env_steps": self.total_steps, "steps_per_s": step_rate,
+                   "success": [curve["success"][s][-1] for s in range(n_seeds)],
+                   "train_success": [curve["train_success"][s][-1] for s in range(n_seeds)],
+                   "reward": [curve["reward"][s][-1] for s in range(n_seeds)],
+                   "restarts": [len(r) for r in restarts], "nonfinite_updates": nf_updates.tolist(),
+                   "nonfinite_resets": nf_resets.tolist()})
+        self.log(f"[{self.label}] task {task} ({TASKS[task].name}) {pos + 1}/{len(self.tasks)} chunk {c + 1}/{n_chunks} "
+                 f"steps {progress.env_steps}/{self.total_steps} per seed | {step_rate:.0f} "
+                 f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
+                 f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - self.t_start)} eta {eta}")
+
+    def _restart(self, carry, good, stalled, agents, pos, c, restarts):
+        """The stalled seeds begin the task again from the protocol's restart start (other seeds go on)."""
+        import jax.numpy as jnp
+
+        protocol, seeds, task = self.protocol, self.seeds, self.tasks[pos]
+        attempt = protocol.restart_attempt(c + 1)
+        start, source = protocol.restart_plan(self.config.task_start, pos, attempt)
+        again, _ = begin_task(*self.programs_starting(start), self.reset_envs, self.seeds_arr, agents, pos, task,
+                              attempt=attempt, source=source)
+        chosen = place(jnp.asarray(stalled), self.layout)
+        carry = select_seeds(chosen, again, carry)
+        good = select_seeds(chosen, (again.agent, again.reward_norm), good)
+        for s in np.flatnonzero(stalled):
+            restarts[s].append(c + 1)
+        self.log(f"[{self.label}] task {task} chunk {c + 1}: training success below {protocol.restart_below} "
+                 + ("" if protocol.restart_check == "last" else "in every chunk of the window ") + "in "
+                 f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
+                 f"(stall restart {attempt}" + ("" if start == "fresh" else f", start {start}")
+                 + (")" if source is None else f", from task {self.tasks[source]}'s network)"))
+        return carry, good
+
+    # ------------------------------------------------------------------------------------------- R's row
+
+    def r_row(self, agents, actors, pos: int, outcome: TaskOutcome):
+        """Row ``pos`` of R (and of the door-angle and distance matrices): every task of the sequence scored
+        with the policy the method reads for it (module docstring). The diagonal is the last curve point."""
+        from hnppo_jax import train
+
+        config, n_seeds, curve = self.config, len(self.seeds), outcome.curve
+        row = np.zeros((n_seeds, len(self.tasks)))
+        door_row = np.zeros((n_seeds, len(self.tasks)))
+        dist_row = np.zeros((n_seeds, len(self.tasks)))
+        for q, tq in enumerate(self.tasks):
+            if q == pos:  # the same program on the same params as the last curve point
+                row[:, q] = [curve["success"][s][-1] for s in range(n_seeds)]
+                door_row[:, q] = [curve["door_angle"][s][-1] for s in range(n_seeds)]
+                dist_row[:, q] = [curve["distance"][s][-1] for s in range(n_seeds)]
+                continue
+            if config.scores_by_slot:
+                actor = self.progs["actor"](agents, train.agent_slot(config, min(pos, q)))
+            elif self.fresh and self.per_task_eval == "own" and q < pos:
+                actor = actors[q]
+            else:
+                actor = actors[pos] if self.fresh else self.progs["actor"](agents, outcome.slot)
+            ev = to_host(self.evaluate(actor, tq))
+            row[:, q] = ev["success"]
+            door_row[:, q] = ev["door_angle"]
+            dist_row[:, q] = ev["distance"]
+            outcome.nonfinite_resets += np.asarray(ev["nonfinite_resets"])
+        return row, door_row, dist_row
+
+    # ------------------------------------------------------------------------------------------- write
+
+    def record_task(self, progress: StudyProgress, pos: int, outcome: TaskOutcome, rows, agents, actors) -> None:
+        """Add the task to the progress, then (with a folder) write its checkpoint."""
+        row, door_row, dist_row = rows
+        progress.rows.append(row.tolist())
+        progress.door_rows.append(door_row.tolist())
+        progress.dist_rows.append(dist_row.tolist())
+        progress.curves.append(outcome.curve)
+        progress.nonfinite_updates.append(outcome.nonfinite_updates.tolist())
+        progress.nonfinite_resets.append(outcome.nonfinite_resets.tolist())
+        progress.nonfinite_rollbacks.append(outcome.rollbacks.tolist())
+        progress.start_transfer.append(outcome.transfer)
+        progress.restarts.append(outcome.restarts)
+        progress.task_chunks.append({"budget": outcome.chunks_budget, "run": len(outcome.curve["env_steps"]),
+                                     "ended_early": outcome.ended_early})
+        progress.done_tasks = pos + 1
+        progress.wall_time_s = time.time() - self.t_start
+        if self.out is not None:
+            ck = self.out / "checkpoints" / f"after_task_{pos}"
+            try:
+                save_checkpoint(ck, agents, actors, progress.as_dict())
+            except OSError as exc:
+                _remove_partial_checkpoint(ck)
+                raise _write_failed(exc, f"checkpoint {ck}", self.out) from exc
+        task = self.tasks[pos]
+        self.emit({"kind": "task", "task": task, "position": pos, "row": row.tolist(), "env_steps": progress.env_steps})
+        self.log(f"[{self.label}] task {task} done: R row {np.round(row, 3).tolist()} "
+                 f"({format_time(progress.wall_time_s)})")
+
+    def finish(self, progress: StudyProgress) -> dict:
+        """The results dict; with a folder (on the writing process), results.json, curves.csv and the plots."""
+        args = (self.record, self.config, self.tasks, self.seeds, progress.as_dict())
+        if not self.writer:
+            results = build_results(*args)
+        else:
+            try:
+                results = write_outputs(self.out, self.record, self.config, self.label, self.tasks, self.seeds,
+                                        progress.as_dict())
+            except OSError as exc:
+                raise _write_failed(exc, f"the outputs (results.json, curves.csv, plots) in {self.out}",
+                                    self.out) from exc
+        self.log(f"[{self.label}] done: A {results['metrics']['mean']['accuracy']:.3f} "
+                 f"REM {results['metrics']['mean']['remembering']:.3f} in {format_time(results['wall_time_s'])}"
+                 + (f"; {self.out}/results.json" if self.writer else ""))
+        return results
+
+
 def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_eval: str = "current",
               stop_after_task: int | None = None, record: dict | None = None, label: str | None = None,
               log: Callable[[str], None] | None = None, on_progress: Callable[[dict], None] | None = None,
@@ -506,233 +795,20 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     success, reward, the task's restarts and non-finite counts so far, steps/s) and every task
     (``"kind": "task"``: its R row per seed, env steps).
     ``layout``: the seed axis split over devices (:class:`hnppo_jax.layout.SeedLayout`; None: one device);
-    a seed's keys do not depend on it (its float32 rounding does: docs/SCALING.md). In a multi-process run every process calls this with the same
-    arguments and process 0 writes the files.
+    a seed's keys do not depend on it (its float32 rounding does: docs/SCALING.md). In a multi-process run
+    every process calls this with the same arguments and process 0 writes the files.
     """
-    import jax
-    import jax.numpy as jnp
-
-    from door_mjx.tasks import TASKS
-    from hnppo_jax import train
-
-    if per_task_eval not in PER_TASK_EVAL:
-        raise ValueError(f"per_task_eval must be one of {PER_TASK_EVAL}, got {per_task_eval!r}")
-    tasks, seeds = tuple(int(t) for t in tasks), tuple(int(s) for s in seeds)
-    if not tasks or not seeds:
-        raise ValueError("run_study needs at least one task and one seed")
-    if resume and out is None:
-        raise ValueError("resume=True needs the study's folder (out)")
-    layout = layout if layout is not None and layout.sharded else None
-    if layout is not None:
-        layout.check(len(seeds))
-    out = None if out is None else Path(out)
-    label = label or config.method
-    log = log or (lambda line: None)
-    emit = on_progress or (lambda event: None)
-    if record is None:
-        record = study_record(config, tasks, seeds, per_task_eval, method=label)
-    n_seeds = len(seeds)
-    seeds_arr = place(jnp.asarray(seeds, jnp.uint32), layout)
-    # On one device, called exactly as every other caller does: the lru caches then share one compile.
-    on = {} if layout is None else {"layout": layout}
-    # The task scheduling (restart, early end) shapes no program: every study shares the compiled programs.
-    progs = agent_programs(config.without_schedule(), **on)
-    protocol = config.protocol
-    # A stall restart begins with a task start of its own (the protocol's restart_start and restart_plan):
-    # per start, its config and programs, built when a restart first needs them.
-    start_programs = {config.task_start: (config, progs)}
-
-    def programs_starting(start):
-        if start not in start_programs:
-            c = config.without_schedule()  # (its schedule's checks are of the study's own start)
-            if config.is_hn:
-                c = dataclasses.replace(c, hnppo=dataclasses.replace(c.hnppo, task_start=start))
-                start_programs[start] = (c, agent_programs(c, **on))
-            else:  # the fine-tuning agents take the start as an argument; a new agent per task has one
-                start_programs[start] = (c, agent_programs(c, **on, **({} if start == "fresh" else {"start": start})))
-        return start_programs[start]
-    chunk = chunk_program(config.program_key(), **on)
-    reset_envs = reset_program(config.env, config.num_envs, **on)
-    evaluate = eval_program(config.env, config.eval_worlds, config.eval_seed, **on)
-    writer = out is not None and is_writer()
-
-    agents = progs["init"](seeds_arr)
-    actors: dict[int, object] = {}
-    progress = {"rows": [], "door_rows": [], "dist_rows": [], "curves": [], "env_steps": 0, "nonfinite_updates": [],
-                "nonfinite_resets": [], "nonfinite_rollbacks": [], "start_transfer": [], "restarts": [],
-                "task_chunks": [], "wall_time_s": 0.0, "done_tasks": 0}
-    found = load_latest_intact(out, agents, progs["actor"](agents, 0), log, record) if resume else None
-    if found is not None:
-        _, agents, actors, progress = found
-        agents, actors = place(agents, layout), place(actors, layout)
-        # Checkpoints written before the rollback guard existed had none to count.
-        progress.setdefault("nonfinite_rollbacks", [[0] * n_seeds for _ in range(progress["done_tasks"])])
-        progress.setdefault("start_transfer", [None] * progress["done_tasks"])
-        progress.setdefault("restarts", [[[] for _ in seeds] for _ in range(progress["done_tasks"])])
-        progress.setdefault("task_chunks", [_task_chunks(config, tasks[q], progress["curves"][q])
-                                            for q in range(progress["done_tasks"])])
-        log(f"[{label}] resuming {out} after task position {progress['done_tasks'] - 1}")
-    progress["study"] = record
-    if writer:
-        try:
-            if resume and out.is_dir():
-                _remove_stale_temporaries(out)
-            out.mkdir(parents=True, exist_ok=True)
-            _atomic_text(out / "study.json", json.dumps(record, indent=1))  # first: a folder with it is a study
-            (out / "checkpoints").mkdir(exist_ok=True)
-        except OSError as exc:
-            raise _write_failed(exc, str(out / "study.json"), out) from exc
-    keep_finite = finite_guard_program()
-
-    emit({"kind": "start", "env_steps": progress["env_steps"], "resumed": found is not None, "rows": progress["rows"]})
-    t_start = time.time() - progress["wall_time_s"]
-    total_steps = sum(config.updates_per_task[t] * config.batch_size for t in tasks)
-    fresh = config.method in train.FRESH_PER_TASK
-    rate = None
-    for pos in range(progress["done_tasks"], len(tasks)):
-        task = tasks[pos]
-        carry, slot = begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task)
-        transfer = getattr(carry.agent, "start_transfer", None)
-        transfer = None if transfer is None or pos == 0 else to_host(transfer).tolist()
-        if transfer is not None:
-            kept = [t >= config.hnppo.transfer_threshold for t in transfer]
-            log(f"[{label}] task {task} start: the previous network's success on it {np.round(transfer, 3).tolist()} "
-                f"(training worlds) -> {['kept' if k else 'output reset' for k in kept]}")
-        curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
-                 "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds], "train_success": [[] for _ in seeds],
-                 "reward": [[] for _ in seeds]}
-        nf_updates = np.zeros(n_seeds, np.int64)
-        nf_resets = np.zeros(n_seeds, np.float64)
-        rollbacks = np.zeros(n_seeds, np.int64)
-        good = (carry.agent, carry.reward_norm)  # each seed's last finite learner state, for the guard
-        steps_task = 0
-        # From the record, so a resumed study gives each task the budget the uninterrupted one would.
-        n_chunks = config.chunks(task) + protocol.carried_chunks(config.chunks, tasks, progress["task_chunks"])
-        ended_early = False
-        restarts: list[list[int]] = [[] for _ in seeds]  # per seed, the chunks after which it restarted
-        for c in range(n_chunks):
-            t0 = time.time()
-            carry, m = chunk(carry, slot, task)
-            good, ok = keep_finite((carry.agent, carry.reward_norm), good)
-            ok = to_host(ok)
-            if not ok.all():
-                carry = carry.replace(agent=good[0], reward_norm=good[1])
-                rollbacks += ~ok
-                log(f"[{label}] task {task} chunk {c + 1}: non-finite learner state in seed(s) "
-                    f"{[seeds[i] for i in np.flatnonzero(~ok)]}; restored from before the chunk (nonfinite_rollbacks)")
-            actor = progs["actor"](carry.agent, slot)
-            ev = to_host(evaluate(actor, task))
-            m = to_host(m)
-            dt = time.time() - t0
-            steps_task += config.eval_every * config.batch_size
-            progress["env_steps"] += config.eval_every * config.batch_size
-            nf_updates += np.asarray(m["nonfinite_updates"]).sum(1)
-            nf_resets += np.asarray(m["nonfinite_resets"]).sum(1) + np.asarray(ev["nonfinite_resets"])
-            curve["env_steps"].append(steps_task)
-            for s in range(n_seeds):
-                curve["success"][s].append(float(ev["success"][s]))
-                curve["door_angle"][s].append(float(ev["door_angle"][s]))
-                curve["distance"][s].append(float(ev["distance"][s]))
-                curve["train_success"][s].append(float(np.mean(m["train_success"][s])))
-                curve["reward"][s].append(float(np.mean(m["reward"][s])))
-            if c > 0 or pos > progress["done_tasks"] or rate is not None:
-                step_rate = n_seeds * config.eval_every * config.batch_size / dt
-                rate = step_rate if rate is None else 0.7 * rate + 0.3 * step_rate
-            eta = "?" if rate is None else format_time((total_steps - progress["env_steps"]) * n_seeds / rate)
-            emit({"kind": "chunk", "task": task, "position": pos, "chunk": c + 1, "chunks": n_chunks,
-                  "env_steps": progress["env_steps"], "total_env_steps": total_steps,
-                  "steps_per_s": n_seeds * config.eval_every * config.batch_size / dt,
-                  "success": [curve["success"][s][-1] for s in range(n_seeds)],
-                  "train_success": [curve["train_success"][s][-1] for s in range(n_seeds)],
-                  "reward": [curve["reward"][s][-1] for s in range(n_seeds)],
-                  "restarts": [len(r) for r in restarts], "nonfinite_updates": nf_updates.tolist(),
-                  "nonfinite_resets": nf_resets.tolist()})
-            log(f"[{label}] task {task} ({TASKS[task].name}) {pos + 1}/{len(tasks)} chunk {c + 1}/{n_chunks} "
-                f"steps {progress['env_steps']}/{total_steps} per seed | {n_seeds * config.eval_every * config.batch_size / dt:.0f} "
-                f"steps/s | eval success {np.round(ev['success'], 3).tolist()} train {np.round(np.mean(m['train_success'], 1), 3).tolist()} "
-                f"| nonfinite {nf_updates.tolist()} | elapsed {format_time(time.time() - t_start)} eta {eta}")
-            # Before the restart: a task that ends restarts no seed.
-            last = [curve["train_success"][s][-1] for s in range(n_seeds)]
-            if protocol.ends_task(c + 1, n_chunks, last):
-                ended_early = True
-                log(f"[{label}] task {task} chunk {c + 1}: training success >= {protocol.end_task_at} in every seed; "
-                    f"the task ends, {n_chunks - c - 1} chunks unspent"
-                    + (" (passed to the next task)" if protocol.carry_budget and pos + 1 < len(tasks) else ""))
-                break
-            stalled = np.asarray(protocol.stalled_seeds(c + 1, n_chunks, curve["train_success"]))
-            if stalled.any():
-                attempt = protocol.restart_attempt(c + 1)
-                start, source = protocol.restart_plan(config.task_start, pos, attempt)
-                again, _ = begin_task(*programs_starting(start), reset_envs, seeds_arr, agents, pos, task,
-                                      attempt=attempt, source=source)
-                chosen = place(jnp.asarray(stalled), layout)
-                carry = select_seeds(chosen, again, carry)
-                good = select_seeds(chosen, (again.agent, again.reward_norm), good)
-                for s in np.flatnonzero(stalled):
-                    restarts[s].append(c + 1)
-                log(f"[{label}] task {task} chunk {c + 1}: training success below {protocol.restart_below} "
-                    + ("" if protocol.restart_check == "last" else "in every chunk of the window ") + "in "
-                    f"seed(s) {[seeds[i] for i in np.flatnonzero(stalled)]}; they begin the task again "
-                    f"(stall restart {attempt}" + ("" if start == "fresh" else f", start {start}")
-                    + (")" if source is None else f", from task {tasks[source]}'s network)"))
-        agents = carry.agent
-        if fresh:
-            actors[pos] = progs["actor"](agents, slot)
-        # Row pos of R.
-        row = np.zeros((n_seeds, len(tasks)))
-        door_row = np.zeros((n_seeds, len(tasks)))
-        dist_row = np.zeros((n_seeds, len(tasks)))
-        for q, tq in enumerate(tasks):
-            if q == pos:  # the same program on the same params as the last curve point
-                row[:, q] = [curve["success"][s][-1] for s in range(n_seeds)]
-                door_row[:, q] = [curve["door_angle"][s][-1] for s in range(n_seeds)]
-                dist_row[:, q] = [curve["distance"][s][-1] for s in range(n_seeds)]
-                continue
-            if config.scores_by_slot:
-                actor = progs["actor"](agents, train.agent_slot(config, min(pos, q)))
-            elif fresh and per_task_eval == "own" and q < pos:
-                actor = actors[q]
-            else:
-                actor = actors[pos] if fresh else progs["actor"](agents, slot)
-            ev = to_host(evaluate(actor, tq))
-            row[:, q] = ev["success"]
-            door_row[:, q] = ev["door_angle"]
-            dist_row[:, q] = ev["distance"]
-            nf_resets += np.asarray(ev["nonfinite_resets"])
-        progress["rows"].append(row.tolist())
-        progress["door_rows"].append(door_row.tolist())
-        progress["dist_rows"].append(dist_row.tolist())
-        progress["curves"].append(curve)
-        progress["nonfinite_updates"].append(nf_updates.tolist())
-        progress["nonfinite_resets"].append(nf_resets.tolist())
-        progress["nonfinite_rollbacks"].append(rollbacks.tolist())
-        progress["start_transfer"].append(transfer)
-        progress["restarts"].append(restarts)
-        progress["task_chunks"].append({"budget": n_chunks, "run": len(curve["env_steps"]), "ended_early": ended_early})
-        progress["done_tasks"] = pos + 1
-        progress["wall_time_s"] = time.time() - t_start
-        if out is not None:
-            ck = out / "checkpoints" / f"after_task_{pos}"
-            try:
-                save_checkpoint(ck, agents, actors, progress)
-            except OSError as exc:
-                _remove_partial_checkpoint(ck)
-                raise _write_failed(exc, f"checkpoint {ck}", out) from exc
-        emit({"kind": "task", "task": task, "position": pos, "row": row.tolist(), "env_steps": progress["env_steps"]})
-        log(f"[{label}] task {task} done: R row {np.round(row, 3).tolist()} ({format_time(progress['wall_time_s'])})")
+    study = _Study(config, tasks, seeds, out, resume=resume, per_task_eval=per_task_eval, record=record,
+                   label=label, log=log, on_progress=on_progress, layout=layout)
+    agents, actors, progress = study.start_or_resume(resume)
+    for pos in range(progress.done_tasks, len(study.tasks)):
+        outcome = study.train_task(agents, pos, progress)
+        agents = outcome.carry.agent
+        if study.fresh:
+            actors[pos] = study.progs["actor"](agents, outcome.slot)
+        rows = study.r_row(agents, actors, pos, outcome)
+        study.record_task(progress, pos, outcome, rows, agents, actors)
         if stop_after_task is not None and pos >= stop_after_task:
-            log(f"[{label}] stopping after task position {pos} (--stop-after-task)")
-            return {"stopped": True, "progress": progress}
-    if not writer:
-        results = build_results(record, config, tasks, seeds, progress)
-    else:
-        try:
-            results = write_outputs(out, record, config, label, tasks, seeds, progress)
-        except OSError as exc:
-            raise _write_failed(exc, f"the outputs (results.json, curves.csv, plots) in {out}", out) from exc
-    log(f"[{label}] done: A {results['metrics']['mean']['accuracy']:.3f} "
-        f"REM {results['metrics']['mean']['remembering']:.3f} in {format_time(results['wall_time_s'])}"
-        + (f"; {out}/results.json" if writer else ""))
-    return results
-
-
+            study.log(f"[{study.label}] stopping after task position {pos} (--stop-after-task)")
+            return {"stopped": True, "progress": progress.as_dict()}
+    return study.finish(progress)

@@ -53,6 +53,7 @@ def test_kinematics_match_mujoco(cenv):
             np.testing.assert_allclose(f.handle_rot, d.xmat[ids.handle_body].reshape(3, 3), atol=2e-5)
 
 
+@pytest.mark.slow
 def test_shapes_determinism_and_nested_vmap(cenv, cbatched):
     reset, step = cbatched
     keys = jax.random.split(jax.random.PRNGKey(0), 6)
@@ -90,6 +91,7 @@ def test_nonfinite_state_is_reset_and_counted_on_cpu_backend(cbatched):
     assert np.all(np.isfinite(np.asarray(s2.obs))) and np.all(np.isfinite(np.asarray(s2.data.qvel)))
 
 
+@pytest.mark.slow
 def test_auto_reset_reports_the_ended_episode(cenv):
     """At a time limit the new episode starts, but the step's metrics still describe the one that ended."""
     s = cenv.reset(jax.random.PRNGKey(0), 0, 0)
@@ -100,6 +102,7 @@ def test_auto_reset_reports_the_ended_episode(cenv):
     assert not np.allclose(np.asarray(final_obs), np.asarray(new.obs))
 
 
+@pytest.mark.slow
 def test_evaluate_scores_any_policy_on_the_same_worlds(cenv):
     """make_evaluate's ``policy`` argument: the default is our Gaussian mean; another policy (here: do
     nothing) is scored on the same held-out worlds, so one that ignores the params gives the same result
@@ -119,6 +122,7 @@ def test_evaluate_scores_any_policy_on_the_same_worlds(cenv):
     assert float(a["distance"]) != float(default["distance"])  # the policy, not the params, acted
 
 
+@pytest.mark.slow
 def test_train_world_success_scores_training_worlds_from_its_key(cenv):
     """The transfer gate's measure: a still policy opens nothing on any task; the same key gives the same
     score; a bad world count is refused before anything is built."""
@@ -138,6 +142,7 @@ def test_train_world_success_scores_training_worlds_from_its_key(cenv):
         make_train_world_success(cenv, 0)
 
 
+@pytest.mark.slow
 def test_sharded_callers_keep_their_worlds_in_their_own_model_copies(monkeypatch):
     """Two devices' shards call the C backend in turn with different worlds in the same slots: with one
     model copy per device (``ways``) each world is written once, not at every step, and the steps give the

@@ -87,6 +87,7 @@ REQUIRED = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_en
             "eval_worlds", "backend")
 
 
+@pytest.mark.slow
 def test_tiny_end_to_end(capsys):
     result = bench_train.main(TINY)
     lines = capsys.readouterr().out.strip().splitlines()

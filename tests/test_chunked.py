@@ -34,6 +34,7 @@ def test_a_compact_hypernetwork_is_smaller_than_what_it_generates_and_computes_c
     assert params["actor"]["mean"]["weight"].shape == (6, 64) and params["critic"]["value"]["bias"].shape == (1,)
 
 
+@pytest.mark.slow
 def test_the_paper_rule_trains_a_compact_hypernetwork_and_holds_an_earlier_task():
     """One regularized lookahead step at task 1 moves theta (chunk embeddings included) and the current
     embedding; with a large beta the step keeps task 0's generated network closer to its target than

@@ -39,6 +39,7 @@ def test_head_is_a_linear_function_of_the_last_hidden_features(init):
     np.testing.assert_allclose(np.asarray(via), np.asarray(direct), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_bias_init_generates_ppos_own_init_for_every_embedding():
     spec = HypernetSpec()  # the reference sizes
     key = jax.random.PRNGKey(3)
@@ -131,6 +132,7 @@ def output_rule():
     return cfg, step, start
 
 
+@pytest.mark.slow
 def test_output_rule_moves_the_generated_network_exactly_as_ppos_adam_moves_its_own(output_rule):
     cfg, step, start = output_rule
     state = start(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1))
@@ -323,6 +325,7 @@ def test_task_start_previous_output_reset_keeps_the_trunk_and_resets_the_output_
     _check_partial_reset(_output_config(task_start="previous-output-reset"), output_layer_mask, "output layer")
 
 
+@pytest.mark.slow
 def test_critic_start_reset_writes_ppos_initial_critic_and_keeps_the_previous_actor():
     """critic_start='reset' with the previous start: the new task's generated critic is PPO's initial critic
     (zero biases, PPO's weight scale), its actor exactly the previous task's; earlier tasks held. Settings
@@ -373,6 +376,7 @@ def test_task_start_shrink_perturb_interpolates_the_actor_toward_a_fresh_init(cr
             dataclasses.replace(cfg, start_keep=bad)
 
 
+@pytest.mark.slow
 def test_a_start_from_an_earlier_source_writes_that_tasks_network():
     """source=0 at task 2 (TrainConfig.restart_source): the new task generates task 0's recorded network,
     not task 1's; both held. A source that is not an earlier task, or one with the drawn start, is refused."""

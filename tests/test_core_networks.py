@@ -158,6 +158,7 @@ def test_embeddings_standard_normal():
     assert abs(e.mean()) < 0.05 and abs(e.std() - 1.0) < 0.05
 
 
+@pytest.mark.slow
 def test_orthogonal_init_without_lapack_is_orthogonal_and_vmaps():
     import jax
     import numpy as np

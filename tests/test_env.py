@@ -57,6 +57,7 @@ def test_contact_slots_small(env):
     assert np.all(env.mj_model.geom_contype == 0) and np.all(env.mj_model.geom_conaffinity == 0)
 
 
+@pytest.mark.slow
 def test_shapes_dtypes_and_all_tasks_step(env, batched):
     reset, step = batched
     keys = jax.random.split(jax.random.PRNGKey(0), 6)
@@ -72,6 +73,7 @@ def test_shapes_dtypes_and_all_tasks_step(env, batched):
     assert np.all(np.asarray(s2.steps) == 1)
 
 
+@pytest.mark.slow
 def test_determinism(env, batched):
     reset, step = batched
     keys = jax.random.split(jax.random.PRNGKey(1), 6)
@@ -122,6 +124,7 @@ def test_world_fields_same_for_mjx_and_mujoco(env):
         np.testing.assert_allclose(np.asarray(getattr(mx, name)), getattr(m, name), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_random_actions_stay_finite(cpu_env):
     """256 envs x 400 policy steps of random actions (with auto-reset through three episodes) on the MuJoCo
     C backend, which CPU training runs; the MJX scene's own check is the next test."""
@@ -148,6 +151,7 @@ def test_random_actions_stay_finite(cpu_env):
     assert np.all(np.isfinite(np.asarray(s.data.qpos)))
 
 
+@pytest.mark.slow
 def test_random_actions_stay_finite_on_mjx(env, batched):
     """The MJX scene under random actions: one env per task, 3 episodes of 128 steps, with the step program
     the tests above compiled (a scan of its own costs minutes to compile on CPU)."""
@@ -166,6 +170,7 @@ def test_random_actions_stay_finite_on_mjx(env, batched):
     assert np.all(np.isfinite(np.asarray(s.data.qpos)))
 
 
+@pytest.mark.slow
 def test_nonfinite_state_is_reset_and_counted(env, batched):
     reset, step = batched
     s = reset(jax.random.split(jax.random.PRNGKey(3), 6), ALL_TASKS, jnp.arange(6))
@@ -178,6 +183,7 @@ def test_nonfinite_state_is_reset_and_counted(env, batched):
     assert np.all(np.isfinite(np.asarray(s2.data.qvel)))
 
 
+@pytest.mark.slow
 def test_scripted_opener_opens_every_task(scripted_runs):
     task_ids, _, _, out = scripted_runs
     success = np.asarray(out[True][0].success)
@@ -185,6 +191,7 @@ def test_scripted_opener_opens_every_task(scripted_runs):
         assert success[task_ids == t].min() == 1.0, (t, success)
 
 
+@pytest.mark.slow
 def test_latch_holds_lever_doors_shut(scripted_runs):
     """Pulling or pushing a lever door without turning the lever does not open it."""
     task_ids, _, _, out = scripted_runs
@@ -199,6 +206,7 @@ def test_latch_holds_lever_doors_shut(scripted_runs):
     assert np.all(np.asarray(trace["phase"])[:, -1] == 3)
 
 
+@pytest.mark.slow
 def test_fidelity_fast_timestep_against_1ms(scripted_runs):
     """The scripted controls at 10 ms x 8 per policy step, replayed at 1 ms x 80: same outcome, close angles."""
     task_ids, keys, idx, out = scripted_runs
@@ -224,6 +232,7 @@ def test_fidelity_fast_timestep_against_1ms(scripted_runs):
     assert np.median(diff) < 0.02 and diff.max() < 0.2, (np.median(diff), diff.max())
 
 
+@pytest.mark.slow
 def test_brax_env_api(cpu_env):
     """brax's training wrappers around our env (on the MuJoCo C backend: the API is the same for both, and
     compiling brax's wrappers around MJX-JAX took a minute here)."""
@@ -280,6 +289,7 @@ def cpu_env():
     return DoorEnv(EnvConfig(backend="mujoco"))
 
 
+@pytest.mark.slow
 def test_backend_parity_contact_free(env, batched, cpu_env):
     """Hook moving in free space, away from the door: the same trajectory on MJX and MuJoCo C."""
     reset, step = batched
@@ -296,6 +306,7 @@ def test_backend_parity_contact_free(env, batched, cpu_env):
     np.testing.assert_allclose(np.asarray(s_c.obs), np.asarray(s_m.obs), atol=5e-3)
 
 
+@pytest.mark.slow
 def test_backend_parity_scripted_contact_rich(scripted_runs, cpu_env):
     """The scripted opener (hooking, pressing, pulling, pushing) has the same outcome on both backends."""
     task_ids, keys, idx, out = scripted_runs
@@ -343,6 +354,7 @@ def test_render_frames_show_the_door_move():
     assert np.abs(frames[1, 20:].astype(int) - frames[0, 20:]).max() == 0  # the caption only touches the top
 
 
+@pytest.mark.slow
 def test_pressing_a_lever_turns_it_by_minus_hinge_side(scripted_runs):
     """The sign hnppo_jax.evaluate's lever_pressed / latch_cleared rely on: the scripted opener, which only
     presses the grip down, opens every lever door with -hinge_side * lever angle past the latch angle."""

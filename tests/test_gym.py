@@ -26,6 +26,7 @@ def test_every_task_passes_gymnasiums_check_env():
             assert not terminated and truncated == (t == 7) and np.isfinite(reward)
 
 
+@pytest.mark.slow
 def test_the_same_actions_give_doorenvs_trajectory():
     """A Gymnasium episode is DoorEnv's: the reset from the same key and world, then step for step the same
     observations, rewards and door angles (to float32 rounding)."""
@@ -57,6 +58,7 @@ def test_the_same_actions_give_doorenvs_trajectory():
     assert not np.allclose(first[12:], second[12:])
 
 
+@pytest.mark.slow
 def test_the_vector_env_steps_every_env_and_resets_in_the_same_step():
     envs = door_gym.DoorVectorEnv(task=0, num_envs=8, episode_length=5)
     obs, info = envs.reset(seed=1)
@@ -98,6 +100,7 @@ def test_bench_gym_refuses_bad_sizes(capsys):
         assert exc.value.code == 2 and f"{flag} must be >= 1" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_cleanrl_style_ppo_loop_drives_the_vector_env(capsys):
     """experiments.probes.gym_ppo: a few PPO updates through the Gymnasium API alone; the episodes that the time
     limit ends are counted and the agent's loss is finite. Bad sizes are refused before anything runs."""

@@ -144,6 +144,7 @@ def test_a_study_resumes_with_the_protocol_it_ran(tmp_path, capsys):
     assert (out / "study.json").read_text() == before and sorted(p.name for p in out.iterdir()) == ["study.json"]
 
 
+@pytest.mark.slow
 def test_finetune_begin_stores_each_network_and_starts_from_the_one_asked_for():
     """The fine-tuning agent keeps the network each task ended with; a start reads the previous copy or an
     earlier one (source), resets the actor's output layer (hidden layers kept) or shrinks the actor toward a
@@ -185,6 +186,7 @@ def test_finetune_begin_stores_each_network_and_starts_from_the_one_asked_for():
         finetune_begin(moved, 2, key, pc, start="drawn")
 
 
+@pytest.mark.slow
 def test_ppo_stored_is_hnppo_fc_up_to_rounding():
     """ppo-stored (fine-tuning, a copy per task, its keys laid out as hnppo-fc's) and hnppo-fc under the
     output rule with PPO's optimizer settings are one computation: on a smoke study whose every chunk ends

@@ -27,6 +27,7 @@ def test_transfer_gated_start_records_each_seeds_measured_transfer(runs):
     assert _load(outs["hnppo"])["start_transfer"] == [None, None]
 
 
+@pytest.mark.slow
 def test_transfer_gate_keeps_or_resets_on_the_measured_success():
     """make_agent's gated begin: the recorded transfer is the previous slot's actor's success on the new
     task's training worlds (the same function, the same key), and the threshold picks between the previous

@@ -107,6 +107,7 @@ def test_only_the_writer_process_writes(runs, tmp_path, monkeypatch):
     assert _numbers(json.loads(json.dumps(r))) == _numbers(_load(runs[1]["ppo"]))
 
 
+@pytest.mark.slow
 def test_output_rule_study_holds_the_first_task(tmp_path):
     """The output update rule end to end: after task 1, task 0's deterministic evaluation is unchanged."""
     out = tmp_path / "out-rule"
@@ -138,6 +139,7 @@ def test_resume_equals_uninterrupted(runs, method):
     assert _numbers(_load(out)) == _numbers(_load(outs[method]))
 
 
+@pytest.mark.slow
 def test_make_train_task_one_program_for_every_task():
     """The whole-task function: one lax.scan, jitted once, reused for two task ids, seeds vmapped."""
     import jax
@@ -163,6 +165,7 @@ def test_make_train_task_one_program_for_every_task():
     assert not np.allclose(np.asarray(m1["train"]["loss"])[0], np.asarray(m1["train"]["loss"])[1])  # seeds differ
 
 
+@pytest.mark.slow
 def test_rollout_and_learn_compose_to_the_chunk():
     """make_rollout + make_learn (+ rollout_metrics), composed by hand, give make_train_chunk's numbers."""
     import jax
@@ -202,6 +205,7 @@ def test_rollout_and_learn_compose_to_the_chunk():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_correlated_exploration_noise():
     """noise_correlation=rho: the rollout's noise (action - mean) / std is N(0, 1) with lag-1 correlation rho
     within episodes; rho=0 keeps the independent draw (and no noise state in the carry)."""

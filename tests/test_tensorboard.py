@@ -19,6 +19,7 @@ def _read(folder):
     return acc
 
 
+@pytest.mark.slow
 def test_a_study_writes_every_curve_and_a_resume_appends_without_a_duplicated_step(tmp_path):
     """Per seed, every scalar at every chunk (step: the seed's policy steps), the steps/s, and the R matrix
     as an image after each task; a study stopped after task 0 (and a chunk of task 1 written past the
@@ -50,6 +51,7 @@ def test_a_study_writes_every_curve_and_a_resume_appends_without_a_duplicated_st
     assert [e.step for e in images] == [128, 256] and images[-1].width == images[-1].height == 2 * 24
 
 
+@pytest.mark.slow
 def test_no_tensorboard_and_a_full_disk(tmp_path, capsys, monkeypatch):
     """--no-tensorboard writes no events; ENOSPC while writing them ends the run with one line naming the
     events and --resume, as for every other output, and the resume goes on."""
