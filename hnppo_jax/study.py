@@ -304,17 +304,17 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "after_training_success": [[float(R[s, i, i]) for i in range(len(tasks))] for s in range(len(seeds))],
         "curves": progress["curves"],
         "env_steps": progress["env_steps"],
-        # what each task ran (below its budget where TrainConfig.end_task_at ended it early)
+        # what each task ran (below its budget where the protocol's end_task_at ended it early)
         "env_steps_per_task": [c["env_steps"][-1] for c in progress["curves"]],
         "nonfinite_updates": progress["nonfinite_updates"],
         "nonfinite_resets": progress["nonfinite_resets"],
         "nonfinite_rollbacks": progress["nonfinite_rollbacks"],
         # transfer-gated starts: per task, each seed's previous-network success at the start (None: not gated)
         "start_transfer": progress.get("start_transfer", [None] * len(progress["rows"])),
-        # stall restarts (TrainConfig.restart_every): per task, per seed, the chunks after which it began again
+        # stall restarts (TaskProtocol.restart_every): per task, per seed, the chunks after which it began again
         "restarts": progress.get("restarts", [[[] for _ in seeds] for _ in progress["rows"]]),
         # per task: its budget in chunks (with what earlier tasks passed on), the chunks it ran, and
-        # whether the early end stopped it (TrainConfig.end_task_at / carry_budget)
+        # whether the early end stopped it (TaskProtocol.end_task_at / carry_budget)
         "task_chunks": progress.get("task_chunks", [_task_chunks(config, t, c) for t, c in zip(tasks, progress["curves"])]),
         "wall_time_s": progress["wall_time_s"],
     }
@@ -426,7 +426,7 @@ def begin_task(config, progs, reset_envs, seeds_arr, agents, pos, task, layout: 
     """The seeds' ``(TaskCarry, slot)`` at the start of the task at position ``pos``: the agents' task start,
     fresh envs of ``task`` and fresh reward normalizers (``progs``: :func:`agent_programs`; ``reset_envs``:
     :func:`reset_program`; all built for ``layout``). ``attempt`` > 0: the keys of that stall restart
-    (``TrainConfig.restart_every``). ``source``: the earlier slot the start begins at (None: the previous;
+    (``TaskProtocol.restart_every``). ``source``: the earlier slot the start begins at (None: the previous;
     :meth:`hnppo_jax.protocol.TaskProtocol.restart_plan`)."""
     from hnppo_jax import train
 
