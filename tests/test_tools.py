@@ -239,3 +239,13 @@ def test_kill_resume_classifies_where_a_kill_landed_and_refuses_bad_input(tmp_pa
             kill_resume.main(argv)
         assert exc.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "k").exists()
+
+
+def test_same_numbers_names_the_keys_that_differ_and_refuses_an_unknown_commit(capsys):
+    from experiments.reliability import same_numbers
+
+    assert same_numbers.compare({"a": 1, "b": [1, 2]}, {"a": 1, "b": [1, 2]}) == []
+    assert same_numbers.compare({"a": 1, "b": [1, 2]}, {"a": 2, "b": [1, 2], "c": 0}) == ["a", "c"]
+    with pytest.raises(SystemExit) as exc:
+        same_numbers.main(["--before", "no-such-revision-xyz"])
+    assert exc.value.code == 2 and "not a commit" in capsys.readouterr().err
