@@ -166,8 +166,6 @@ def test_study_identity_ignores_sections_a_method_never_reads(tmp_path, capsys):
            "object repeats with --protocol paper" in capsys.readouterr().err
 
 
-
-
 def test_presets_carry_their_hnppo_optimizer():
     """cpu: optax Adam at the preset's lr/clip/beta; paper: the reference values; flags win over both."""
     from experiments.presets import CPU
@@ -254,3 +252,36 @@ def test_every_option_of_the_user_programs_says_what_it_does(program, capsys):
         parser.parse_args(["--help"])
     text = capsys.readouterr().out
     assert exc.value.code == 0 and all(a.option_strings[0] in text for a in options)
+
+
+def test_named_presets_are_frozen():
+    """A preset's meaning never changes under its name (a changed one gets a new name, as protocols do): the
+    entries as defined, its HN-PPO fields left at None where the paper's defaults apply."""
+    import dataclasses
+
+    from experiments.presets import PRESETS
+
+    def fields(name):
+        d = dataclasses.asdict(PRESETS[name])
+        d.pop("doc")
+        return {k: v for k, v in d.items() if v is not None}
+
+    assert set(PRESETS) == {"paper", "cpu", "smoke"}
+    assert fields("paper") == {"name": "paper", "num_envs": 8, "rollout_steps": 4096,
+                               "updates_per_task": (366, 366, 366, 366, 732, 732), "epochs": 10,
+                               "minibatches": 256, "eval_every": 6, "eval_worlds": 100, "episode_length": 128,
+                               "protocol": "paper"}
+    assert fields("cpu") == {"name": "cpu", "num_envs": 128, "rollout_steps": 128, "updates_per_task": (144,) * 6,
+                             "epochs": 4, "minibatches": 16, "eval_every": 12, "eval_worlds": 100,
+                             "episode_length": 128, "hnppo_adam_flavor": "torch", "hnppo_lr": 0.001,
+                             "hnppo_max_grad_norm": 0.5, "hnppo_beta": 5.0, "hnppo_critic_lr": 0.001,
+                             "hnppo_hnet_init": "bias", "hnppo_update_rule": "output", "hnppo_task_start": "previous",
+                             "hnppo_loss": {"clip_eps": 0.2, "vf_coef": 0.5, "ent_coef": 0.0, "value_loss": "max",
+                                            "value_clip": None, "normalize_advantages": False,
+                                            "mean_bound_coef": 0.0},
+                             "protocol": "adaptive"}
+    assert fields("smoke") == {"name": "smoke", "num_envs": 4, "rollout_steps": 16, "updates_per_task": (2,) * 6,
+                               "epochs": 1, "minibatches": 2, "eval_every": 1, "eval_worlds": 2, "episode_length": 16,
+                               "protocol": "paper"}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PRESETS["cpu"].num_envs = 64
