@@ -18,6 +18,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from hnppo_jax.methods import FRESH_PER_TASK
 from hnppo_jax.metrics import aggregate_metrics, cl_metrics, own_agent_matrix
 
 # The seed paper's Table (docs/REFERENCE.md, section 5): mean over 3 seeds; None where the paper gives no number.
@@ -34,9 +35,6 @@ PAPER = {
     "hnppo-fc-beta0": {"accuracy": 0.24, "forward_transfer": 0.03, "bwt_plus": 0.00, "remembering": 0.24},
 }
 METRIC_KEYS = ("accuracy", "forward_transfer", "bwt_plus", "remembering")
-# A new agent per task: R has two readings for these (own_agent_matrix). The twin of
-# hnppo_jax.train.FRESH_PER_TASK, not imported: the trainer brings jax (~3 s); a test keeps the two equal.
-FRESH_PER_TASK = ("ppo", "hnppo-fresh")
 METRIC_NAMES = {"accuracy": "A", "forward_transfer": "FT", "bwt_plus": "BWT+", "remembering": "REM"}
 
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from hnppo_jax.methods import FINETUNE_METHODS, FRESH_CRITIC, FRESH_PER_TASK
+
 RESTART_SOURCES = ("previous", "earlier", "reset-then-earlier")
 RESTART_CHECKS = ("last", "window-best")
 # The task starts a restart may begin with: the names of hnppo.TASK_STARTS that a fine-tuning agent with
@@ -106,8 +108,6 @@ class TaskProtocol:
     def for_method(self, method: str) -> "TaskProtocol":
         """This protocol as ``method`` takes it: a method with a new agent per task has no network to
         restart from and no critic to reset, so those fields go to their off values (the name stays)."""
-        from hnppo_jax.train import FRESH_CRITIC, FRESH_PER_TASK
-
         p = dataclasses.replace(self, critic_reset=False) if method in FRESH_CRITIC else self
         if method in FRESH_PER_TASK:
             p = dataclasses.replace(p, restart_start=None, restart_source="previous")
@@ -116,8 +116,6 @@ class TaskProtocol:
     def check_method(self, method: str, task_start: str) -> None:
         """Refuse a field ``method`` cannot take (ValueError, one line). ``task_start``: the method's own
         start of a new task (hnppo.TASK_STARTS' names; ``fresh`` for a new agent per task)."""
-        from hnppo_jax.train import FINETUNE_METHODS, FRESH_CRITIC, FRESH_PER_TASK
-
         if self.critic_reset and method in FRESH_CRITIC:
             raise ValueError(f"protocol {self.name!r}: {method}'s critic is new at every task already, so it "
                              "cannot take critic_reset=True")

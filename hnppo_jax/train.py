@@ -46,11 +46,7 @@ from hnppo_jax.ppo_agent import (PPOAgentConfig, finetune_begin, finetune_params
                                  make_ppo_update_step, ppo_agent_init, ppo_agent_reset_optimizer)
 from hnppo_jax.protocol import TaskProtocol
 
-METHODS = ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc")
-HN_METHODS = ("hnppo-fresh", "hnppo", "hnppo-fc")
-FRESH_PER_TASK = ("ppo", "hnppo-fresh")  # a new agent at every task
-FRESH_CRITIC = ("ppo", "hnppo-fresh", "hnppo-fc", "ppo-stored")  # a new critic at every task, by the method
-FINETUNE_METHODS = ("ppo-finetune", "ppo-stored")  # one plain agent through the sequence, a copy kept per task
+from hnppo_jax.methods import FINETUNE_METHODS, FRESH_CRITIC, FRESH_PER_TASK, HN_METHODS, METHODS  # noqa: F401
 
 
 @dataclasses.dataclass(frozen=True)

@@ -87,10 +87,11 @@ def test_own_agent_matrix_keeps_each_earlier_tasks_diagonal():
     assert R[1, 0] == 0.2  # the input is not changed
     with pytest.raises(ValueError, match="square"):
         own_agent_matrix(np.zeros((2, 3)))
-    # the report keeps its own copy of the trainer's list (importing the trainer costs the report ~3 s of jax)
-    from experiments import report
-    from hnppo_jax import train
-    assert report.FRESH_PER_TASK == train.FRESH_PER_TASK
+    # the report reads the trainer's method lists without importing the trainer (no jax at its import)
+    import subprocess
+    import sys
+    code = "import sys, experiments.report; print('jax' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
 
 
 def test_paper_gap_table_says_where_ours_and_the_paper_part():
