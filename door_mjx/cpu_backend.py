@@ -33,6 +33,13 @@ from door_mjx import scene as scene_lib
 _START_TIME = 1.0  # rollouts start here; a time below it means MuJoCo reset the simulation
 
 
+def _as_slice(idx: np.ndarray):
+    """A run of consecutive indices as a slice (a view, not a gather), else the indices themselves."""
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
 class BatchedMujocoPhysics:
     def __init__(self, mj_model: mujoco.MjModel, ids: scene_lib.SceneIds, physics: scene_lib.PhysicsConfig,
                  reward_substep: int, threads: int = 0, ways: int | None = None):
@@ -44,6 +51,7 @@ class BatchedMujocoPhysics:
         self._models: list[list[mujoco.MjModel]] = []  # [way][slot]
         self._worlds: np.ndarray | None = None  # [way, slot, world numbers]
         self._calls = 0
+        self._bufs: dict[int, dict[str, np.ndarray]] = {}
         self._ways = ways  # model copies per slot; None: one per local device, fixed at the first step
         self._datas = [mujoco.MjData(mj_model) for _ in range(self.threads)]
         # One persistent thread pool per physics object (mujoco.rollout's own persistent pool is global).
@@ -64,75 +72,110 @@ class BatchedMujocoPhysics:
         self._time_idx = int(np.flatnonzero(s == 999.0)[0])
         qpos_idx = np.array([int(np.flatnonzero(s == 1000 + i)[0]) for i in range(self.base.nq)])
         qvel_idx = np.array([int(np.flatnonzero(s == 2000 + i)[0]) for i in range(self.base.nv)])
-        return qpos_idx, qvel_idx
+        return _as_slice(qpos_idx), _as_slice(qvel_idx)
 
-    def _sync_worlds(self, leaves: list[np.ndarray], n: int) -> list[mujoco.MjModel]:
-        """The MjModel for each of the ``n`` slots, holding the world the slot holds now.
+    def _unpack_world(self, row: np.ndarray):
+        """One env's WorldParams (numpy) from its row of the packed world numbers."""
+        treedef, layout = self._world_layout
+        leaves, at = [], 0
+        for shape, dtype in layout:
+            size = int(np.prod(shape))
+            leaves.append(row[at:at + size].reshape(shape).astype(dtype))
+            at += size
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+
+    def _sync_worlds(self, flat: np.ndarray) -> list[mujoco.MjModel]:
+        """The MjModel for each of the ``n`` slots (rows of ``flat``, the packed world numbers), holding
+        the world the slot holds now.
 
         Each slot keeps ``ways`` model copies (one per local device): when the seed axis is sharded
         (hnppo_jax.layout), every device calls this with its own envs in the same slots, and one copy per
         slot would rewrite every world on every step. A slot reuses the copy that already holds its world,
         else rewrites its least recently used one. On one device (one way) this is the plain cache."""
-        flat = np.concatenate([x.reshape(n, -1).astype(np.float64) for x in leaves], axis=1)
+        n = flat.shape[0]
         if self._worlds is None:
             self.ways = self._ways or max(1, jax.local_device_count())
             self._models = [[] for _ in range(self.ways)]
-            self._worlds = np.full((self.ways, 0, flat.shape[1]), np.nan)
+            self._worlds = np.full((self.ways, 0, flat.shape[1]), np.nan, np.float32)
             self._last_used = np.zeros((self.ways, 0), np.int64)
         have = self._worlds.shape[1]
         if have < n:
             for way in self._models:
                 way.extend(self.base.__copy__() for _ in range(n - have))
-            self._worlds = np.concatenate([self._worlds, np.full((self.ways, n - have, flat.shape[1]), np.nan)], 1)
+            self._worlds = np.concatenate(
+                [self._worlds, np.full((self.ways, n - have, flat.shape[1]), np.nan, np.float32)], 1)
             self._last_used = np.concatenate([self._last_used, np.zeros((self.ways, n - have), np.int64)], 1)
         self._calls += 1
-        slots = np.arange(n)
-        match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
-        hit = match.any(0)
-        way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
-        changed = np.flatnonzero(~hit)
+        if self.ways == 1:  # the common case, without the [ways, n, k] comparison's temporaries
+            changed = np.flatnonzero(np.any(self._worlds[0, :n] != flat, axis=1))
+            way = np.zeros(n, np.int64)
+        else:
+            match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
+            hit = match.any(0)
+            way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
+            changed = np.flatnonzero(~hit)
+        for i in changed:
+            scene_lib.apply_world_mujoco(self._models[way[i]][i], self._unpack_world(flat[i]), self.ids,
+                                         self.physics)
         if changed.size:
-            per_env = [x.reshape(n, *x.shape[x.ndim - nd:]) for x, nd in zip(leaves, self._leaf_ndim)]
-            for i in changed:
-                world = jax.tree_util.tree_unflatten(self._treedef, [x[i] for x in per_env])
-                scene_lib.apply_world_mujoco(self._models[way[i]][i], world, self.ids, self.physics)
             self._worlds[way[changed], changed] = flat[changed]
-        self._last_used[way, slots] = self._calls
+        self._last_used[way, np.arange(n)] = self._calls
+        if self.ways == 1:
+            return self._models[0][:n]
         return [self._models[w][i] for i, w in enumerate(way)]
 
-    def _host_step(self, world_leaves, qpos, qvel, ctrl):
-        with self._lock:
-            lead = qpos.shape[:-1]
-            n = int(np.prod(lead)) if lead else 1
-            leaves = [np.asarray(x) for x in world_leaves]
-            models = self._sync_worlds(leaves, n)
+    def _buffers(self, n: int) -> dict[str, np.ndarray]:
+        """The rollout's host arrays for a batch of ``n``, allocated once per batch size.
+
+        Only qpos, qvel and the controls are written per call; the rest of the initial state (time, the
+        zero act and warm start) never changes, and `mujoco.rollout` writes the outputs in full."""
+        bufs = self._bufs.get(n)
+        if bufs is None:
+            nstep = self.physics.substeps
             state = np.zeros((n, self._nstate))
             state[:, self._time_idx] = _START_TIME
-            state[:, self._qpos_idx] = np.asarray(qpos, np.float64).reshape(n, -1)
-            state[:, self._qvel_idx] = np.asarray(qvel, np.float64).reshape(n, -1)
-            control = np.repeat(np.asarray(ctrl, np.float64).reshape(n, 1, -1), self.physics.substeps, axis=1)
-            nstep = self.physics.substeps
-            out = np.empty((n, nstep, self._nstate))
-            self._rollout.rollout(models, self._datas, state, control,
-                                  control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True, nstep=nstep,
-                                  initial_warmstart=np.zeros((n, self.base.nv)), state=out,
-                                  sensordata=np.empty((n, nstep, self.base.nsensordata)))
+            bufs = dict(state=state, control=np.zeros((n, nstep, self.base.nu)),
+                        warmstart=np.zeros((n, self.base.nv)), out=np.empty((n, nstep, self._nstate)),
+                        sensordata=np.empty((n, nstep, self.base.nsensordata)))
+            self._bufs[n] = bufs
+        return bufs
+
+    def _host_step(self, packed):
+        with self._lock:
+            nq, nv, nu = self.base.nq, self.base.nv, self.base.nu
+            lead = packed.shape[:-1]
+            n = int(np.prod(lead)) if lead else 1
+            flat = np.asarray(packed).reshape(n, -1)
+            w = flat.shape[1] - (nq + nv + nu)
+            qpos, qvel, ctrl = flat[:, w:w + nq], flat[:, w + nq:w + nq + nv], flat[:, w + nq + nv:]
+            models = self._sync_worlds(flat[:, :w])
+            b = self._buffers(n)
+            b["state"][:, self._qpos_idx] = qpos
+            b["state"][:, self._qvel_idx] = qvel
+            b["control"][:] = ctrl[:, None, :]
+            self._rollout.rollout(models, self._datas, b["state"], b["control"],
+                                  control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
+                                  nstep=self.physics.substeps, initial_warmstart=b["warmstart"], state=b["out"],
+                                  sensordata=b["sensordata"])
+            out = b["out"]
             # MuJoCo C resets a simulation whose state went bad (time restarts at 0): report it as diverged.
-            bad_input = ~(np.isfinite(qpos).reshape(n, -1).all(1) & np.isfinite(qvel).reshape(n, -1).all(1))
+            bad_input = ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1))
             diverged = bad_input | np.any(out[:, :, self._time_idx] < _START_TIME, axis=1)
-            q_reward = out[:, self.reward_substep - 1][:, self._qpos_idx]
-            q_final = out[:, -1][:, self._qpos_idx]
-            v_final = out[:, -1][:, self._qvel_idx]
             f32 = lambda a, k: a.astype(np.float32).reshape(*lead, k)  # noqa: E731
-            return (f32(q_reward, self.base.nq), f32(q_final, self.base.nq), f32(v_final, self.base.nv),
-                    diverged.reshape(lead))
+            return (f32(out[:, self.reward_substep - 1, self._qpos_idx], nq), f32(out[:, -1, self._qpos_idx], nq),
+                    f32(out[:, -1, self._qvel_idx], nv), diverged.reshape(lead))
 
     def step(self, world, qpos, qvel, ctrl):
-        """(qpos at the reward substep, final qpos, final qvel, diverged) after one policy step of one env."""
+        """(qpos at the reward substep, final qpos, final qvel, diverged) after one policy step of one env.
+
+        Everything crosses the callback as one float32 array each way: JAX's callback machinery pays per
+        argument (a device_put each), and the world alone is 21 leaves. The world's integer fields are
+        small labels (task, handle, sides), exact in float32."""
         leaves, treedef = jax.tree_util.tree_flatten(world)
-        self._treedef = treedef
-        self._leaf_ndim = [jnp.ndim(x) for x in leaves]
+        self._world_layout = (treedef, [(jnp.shape(x), jnp.result_type(x)) for x in leaves])
         nq, nv = self.base.nq, self.base.nv
+        packed = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves]
+                                 + [jnp.ravel(x).astype(jnp.float32) for x in (qpos, qvel, ctrl)])
         shapes = (jax.ShapeDtypeStruct((nq,), jnp.float32), jax.ShapeDtypeStruct((nq,), jnp.float32),
                   jax.ShapeDtypeStruct((nv,), jnp.float32), jax.ShapeDtypeStruct((), jnp.bool_))
-        return jax.pure_callback(self._host_step, shapes, leaves, qpos, qvel, ctrl, vmap_method="broadcast_all")
+        return jax.pure_callback(self._host_step, shapes, packed, vmap_method="broadcast_all")

@@ -167,3 +167,36 @@ def test_sharded_callers_keep_their_worlds_in_their_own_model_copies(monkeypatch
     one_step = jax.jit(jax.vmap(single.step))
     np.testing.assert_array_equal(np.asarray(a2.obs), np.asarray(one_step(one_step(shard_a, act), act).obs))
     np.testing.assert_array_equal(np.asarray(b2.obs), np.asarray(one_step(one_step(shard_b, act), act).obs))
+
+
+def test_a_world_crosses_the_callback_packed_and_comes_back_exact(cenv, cbatched):
+    """The step packs each env's world, state and action into one float32 row: unpacked on the host, the
+    world is the env's own, integer labels as integers, and a single-world slot is written once."""
+    reset, step = cbatched
+    s = reset(jax.random.split(jax.random.PRNGKey(3), 6), ALL_TASKS, jnp.arange(6))
+    step(s, jnp.zeros((6, ACTION_DIM)))
+    phys = cenv._cpu
+    leaves = jax.tree_util.tree_leaves(s.world)
+    for i in range(6):
+        row = np.concatenate([np.ravel(np.asarray(x[i])).astype(np.float32) for x in leaves])
+        back = jax.tree_util.tree_leaves(phys._unpack_world(row))
+        for got, want in zip(back, leaves):
+            assert got.dtype == np.asarray(want).dtype and got.shape == np.asarray(want[i]).shape
+            np.testing.assert_array_equal(got, np.asarray(want[i]))
+    assert phys._unpack_world(row).task == 5
+
+
+def test_host_buffers_serve_each_batch_size_on_its_own(cenv, cbatched):
+    """The rollout's host arrays are kept per batch size: a batch of 2 stepped between two batches of 6
+    leaves the 6-batch's numbers as a fresh physics object gives them."""
+    reset, step = cbatched
+    a = jnp.full((6, ACTION_DIM), 0.4, jnp.float32)
+    s6 = reset(jax.random.split(jax.random.PRNGKey(5), 6), ALL_TASKS, jnp.arange(6))
+    s2 = reset(jax.random.split(jax.random.PRNGKey(6), 2), ALL_TASKS[:2], jnp.arange(2) + 50)
+    first = step(s6, a)
+    step(s2, a[:2])
+    again = step(s6, a)
+    np.testing.assert_array_equal(np.asarray(first.obs), np.asarray(again.obs))
+    fresh = DoorEnv(EnvConfig(backend="mujoco"))
+    np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(fresh.step))(s6, a).obs), np.asarray(first.obs))
+    assert {2, 6} <= set(cenv._cpu._bufs)
