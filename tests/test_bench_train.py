@@ -77,7 +77,8 @@ POSITIVE = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_en
             "compile_chunk_s", "rollout_s", "update_s", "eval_s_per_update", "iteration_s", "rollout_frac",
             "update_frac", "eval_frac", "chunk_s_per_update", "update_s_task0", "chunk_s_1_seed",
             "chunk_s_n_seeds", "wall_3_seeds_over_1", "wall_n_seeds_over_1", "compile_n_seeds_s",
-            "six_task_wall_s", "update_step_ms", "update_step_bytes", "machine_copy_gbps", "update_step_floor_ms",
+            "six_task_wall_s", "cpu_backend_policy_steps_per_s", "raw_mujoco_policy_steps_per_s",
+            "cpu_backend_over_raw", "rollout_over_cpu_backend", "update_step_ms", "update_step_bytes", "machine_copy_gbps", "update_step_floor_ms",
             "update_step_over_floor", "update_step_min_bytes", "update_step_over_fused_floor", "ppo_update_step_ms",
             "update_step_over_ppo")
 REQUIRED = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_env", "compiles_for_six_tasks",
@@ -103,6 +104,8 @@ def test_tiny_end_to_end(capsys):
     assert out["backend"] == "mujoco" and out["platform"] == "cpu"
     assert out["train_over_env"] == pytest.approx(out["train_policy_steps_per_s"] / out["env_policy_steps_per_s"],
                                                   rel=1e-2)
+    assert out["rollout_over_cpu_backend"] == pytest.approx(
+        out["env_policy_steps_per_s"] / out["cpu_backend_policy_steps_per_s"], rel=1e-2)
     assert out["rollout_frac"] + out["update_frac"] + out["eval_frac"] == pytest.approx(1.0, abs=1e-3)
     # One compiled program serves the six tasks (and every per-task piece compiles once).
     assert out["compiles_for_six_tasks"] == 1

@@ -8,12 +8,22 @@ MjModels written from the same worlds, the same actions held for the same subste
 env itself with `backend="mujoco"` (MuJoCo C called through `jax.pure_callback` from inside the same jitted,
 vmapped scan, observation and reward included). Policy steps/s are the
 median of `--repeats` timed calls after one warm-up call; compile time is the first call's time minus a
-timed call. The last line is a JSON object.
+timed call.
+
+At the training batch the run also measures the limit and where the CPU backend's time goes:
+``raw_mujoco_policy_steps_per_s`` (the raw rollout above), ``raw_mujoco_per_step_calls_policy_steps_per_s``
+(the same rollout called once per policy step, as the env must: each call restarts from a state and a zero
+warm start), ``cpu_backend_over_raw``, and ``profile_ms``, one policy step of the whole batch split into
+the JAX side (the env step with the physics replaced by a pure-JAX stand-in), the callback's entry and exit
+(a no-op host function of the same signature, less the JAX side), and on the host the world sync
+(``_sync_worlds``), ``Rollout.rollout`` itself and the state packing (the host function less those two).
+The last line is a JSON object.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -36,9 +46,6 @@ def main(argv=None):
 
     import jax
     import jax.numpy as jnp
-    import mujoco
-    import numpy as np
-    from mujoco import rollout
 
     from door_mjx import scene
     from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
@@ -49,18 +56,6 @@ def main(argv=None):
     slots = scene.contact_slots(env.base_model)
     print(f"device: {jax.devices()[0].device_kind}; contact slots: {slots}; policy step = {sub} x "
           f"{env.config.physics.timestep} s", flush=True)
-
-    def time_calls(fn):
-        t0 = time.perf_counter()
-        fn()
-        first = time.perf_counter() - t0
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        med = statistics.median(times)
-        return med, max(first - med, 0.0)
 
     results = {}
     for b in batches:
@@ -73,43 +68,24 @@ def main(argv=None):
         def run(s, acts):
             return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, acts)[0]
 
-        mjx_t, compile_s = time_calls(lambda: jax.block_until_ready(run(states, actions)))
+        mjx_t, compile_s = _time_calls(lambda: jax.block_until_ready(run(states, actions)), args.repeats)
         mjx_rate = b * args.steps / mjx_t
 
-        c_states = jax.jit(jax.vmap(cpu_env.reset, in_axes=(0, 0, 0)))(
-            jax.random.split(jax.random.PRNGKey(0), b), tasks, jnp.arange(b))
-
-        @jax.jit
-        def run_cpu(s, acts):
-            return jax.lax.scan(lambda s, a: (jax.vmap(cpu_env.step)(s, a), None), s, acts)[0]
-
-        cb_t, cb_compile = time_calls(lambda: jax.block_until_ready(run_cpu(c_states, actions)))
-        cb_rate = b * args.steps / cb_t
-
-        # MuJoCo C: the same worlds written into per-env models, the same held actions.
-        worlds = jax.tree.map(np.asarray, states.world)
-        models = []
-        for i in range(b):
-            m = env.mj_model.__copy__()
-            scene.apply_world_mujoco(m, jax.tree.map(lambda x, i=i: x[i], worlds), env.ids, env.config.physics)
-            models.append(m)
-        datas = [mujoco.MjData(models[0]) for _ in range(args.threads)]
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        init = np.zeros((b, mujoco.mj_stateSize(models[0], spec)))
-        d0 = mujoco.MjData(models[0])
-        for i in range(b):
-            d0.qpos[:] = np.asarray(states.data.qpos[i])
-            d0.qvel[:] = 0.0
-            mujoco.mj_getState(models[i], d0, init[i], spec)
-        ctrl = np.repeat(np.asarray(actions).transpose(1, 0, 2), sub, axis=1).astype(np.float64)
-        c_t, _ = time_calls(lambda: rollout.rollout(models, datas, init, ctrl, persistent_pool=True))
-        c_rate = b * args.steps / c_t
-        results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s, cb=cb_rate, cb_compile=cb_compile)
+        lim = cpu_limits(cpu_env, b, args.steps, args.repeats, per_step_calls=b == args.train_batch)
+        cb_rate, cb_compile, c_rate, c_calls_rate = lim["cpu_backend"], lim["cpu_backend_compile_s"], lim["raw"], \
+            lim["raw_per_step_calls"]
+        results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s, cb=cb_rate, cb_compile=cb_compile,
+                          c_calls=c_calls_rate)
         print(f"batch {b:5d}: MJX {mjx_rate:8.0f} policy steps/s (compile {compile_s:5.1f} s) | raw MuJoCo C "
               f"({args.threads} threads) {c_rate:8.0f} ({c_rate / mjx_rate:5.1f}x) | CPU backend in the scan "
               f"{cb_rate:8.0f} ({cb_rate / mjx_rate:5.1f}x MJX, compile {cb_compile:4.1f} s)", flush=True)
 
+    prof = profile_cpu_step(cpu_env, args.train_batch, args.steps, args.repeats)
     r = results[args.train_batch]
+    print(f"batch {args.train_batch}: raw MuJoCo C called once per policy step {r['c_calls']:8.0f} policy steps/s; "
+          f"CPU backend over raw {r['cb'] / r['c']:.2f}", flush=True)
+    print("one policy step of the CPU backend (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
+          flush=True)
     print(json.dumps({
         "device": jax.devices()[0].device_kind,
         "batch": args.train_batch,
@@ -121,12 +97,176 @@ def main(argv=None):
         "cpu_backend_policy_steps_per_s": round(r["cb"], 1),
         "cpu_backend_over_mjx": round(r["cb"] / r["mjx"], 2),
         "cpu_backend_compile_s": round(r["cb_compile"], 2),
+        "raw_mujoco_policy_steps_per_s": round(r["c"], 1),
+        "raw_mujoco_per_step_calls_policy_steps_per_s": round(r["c_calls"], 1),
+        "cpu_backend_over_raw": round(r["cb"] / r["c"], 3),
+        "cpu_backend_over_raw_per_step_calls": round(r["cb"] / r["c_calls"], 3),
+        "profile_ms": {k: round(v, 4) for k, v in prof.items()},
         "substeps": sub,
         "timestep": env.config.physics.timestep,
         "threads": args.threads,
         "by_batch": {str(k): {"mjx": round(v["mjx"], 1), "mujoco_c": round(v["c"], 1), "cpu_backend": round(v["cb"], 1)}
                      for k, v in results.items()},
     }))
+
+
+def _time_calls(fn, repeats: int) -> tuple[float, float]:
+    """(median seconds of ``repeats`` calls after one warm-up call, the warm-up's extra time: compile)."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    return med, max(first - med, 0.0)
+
+
+def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True) -> dict:
+    """Policy steps/s of ``batch`` envs (task i % 6, world i) on the CPU backend and its limits, with the
+    same worlds and held random actions: ``cpu_backend`` (the env's step in a jitted, vmapped ``steps``-step
+    scan), ``raw`` (`mujoco.rollout` over per-env MjModels, one call for the ``steps`` policy steps) and
+    ``raw_per_step_calls`` (:func:`raw_per_step_calls`; None unless ``per_step_calls``)."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    import numpy as np
+    from mujoco import rollout
+
+    from door_mjx import scene
+    from door_mjx.env import ACTION_DIM
+
+    threads = cpu_env._cpu.threads
+    sub = cpu_env.config.physics.substeps
+    states = jax.jit(jax.vmap(cpu_env.reset, in_axes=(0, 0, 0)))(
+        jax.random.split(jax.random.PRNGKey(0), batch), jnp.arange(batch) % 6, jnp.arange(batch))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, ACTION_DIM), minval=-1, maxval=1)
+
+    @jax.jit
+    def run_cpu(s, acts):
+        return jax.lax.scan(lambda s, a: (jax.vmap(cpu_env.step)(s, a), None), s, acts)[0]
+
+    cb_t, cb_compile = _time_calls(lambda: jax.block_until_ready(run_cpu(states, actions)), repeats)
+
+    worlds = jax.tree.map(np.asarray, states.world)
+    models = []
+    for i in range(batch):
+        m = cpu_env.mj_model.__copy__()
+        scene.apply_world_mujoco(m, jax.tree.map(lambda x, i=i: x[i], worlds), cpu_env.ids, cpu_env.config.physics)
+        models.append(m)
+    datas = [mujoco.MjData(models[0]) for _ in range(threads)]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    init = np.zeros((batch, mujoco.mj_stateSize(models[0], spec)))
+    d0 = mujoco.MjData(models[0])
+    for i in range(batch):
+        d0.qpos[:] = np.asarray(states.data.qpos[i])
+        d0.qvel[:] = 0.0
+        mujoco.mj_getState(models[i], d0, init[i], spec)
+    ctrl = np.repeat(np.asarray(actions).transpose(1, 0, 2), sub, axis=1).astype(np.float64)
+    c_t, _ = _time_calls(lambda: rollout.rollout(models, datas, init, ctrl, persistent_pool=True), repeats)
+    calls = None
+    if per_step_calls:
+        calls = batch * steps / _time_calls(lambda: raw_per_step_calls(models, datas, init, ctrl, sub), repeats)[0]
+    return {"cpu_backend": batch * steps / cb_t, "cpu_backend_compile_s": cb_compile, "raw": batch * steps / c_t,
+            "raw_per_step_calls": calls}
+
+
+def raw_per_step_calls(models, datas, init, ctrl, substeps):
+    """Raw `mujoco.rollout`, one call per policy step from the same initial states (as the CPU backend
+    calls it: a restart from a state with a zero warm start, outputs preallocated, checks skipped)."""
+    import mujoco
+    import numpy as np
+
+    n, nv = init.shape[0], models[0].nv
+    runner = _raw_runner(len(datas))
+    out = np.empty((n, substeps, init.shape[1]))
+    sensordata = np.empty((n, substeps, models[0].nsensordata))
+    warm = np.zeros((n, nv))
+    chunks = [np.ascontiguousarray(ctrl[:, k:k + substeps]) for k in range(0, ctrl.shape[1], substeps)]
+    for c in chunks:
+        runner.rollout(models, datas, init, c, control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
+                       nstep=substeps, initial_warmstart=warm, state=out, sensordata=sensordata)
+
+
+@functools.lru_cache(maxsize=None)
+def _raw_runner(threads: int):
+    from mujoco import rollout
+
+    return rollout.Rollout(nthread=threads if threads > 1 else 0)
+
+
+def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
+    """Milliseconds per policy step of ``batch`` envs on the CPU backend, split into its pieces (see the
+    module docstring). Each piece is a median over ``repeats`` timed calls of a jitted ``steps``-step scan;
+    the host pieces are timed inside the real step's calls by wrapping the physics object's methods."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from door_mjx.env import ACTION_DIM
+
+    phys = env._cpu
+    nq, nv = env.mj_model.nq, env.mj_model.nv
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), jnp.arange(batch) % 6,
+                                          jnp.arange(batch))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, ACTION_DIM), minval=-1, maxval=1)
+
+    def per_step_ms(physics_step) -> float:
+        saved = phys.step
+        phys.step = physics_step
+        try:
+            run = jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, a)[0])
+            jax.block_until_ready(run(states, actions))
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(run(states, actions))
+                times.append(time.perf_counter() - t0)
+        finally:
+            phys.step = saved
+        return statistics.median(times) / steps * 1e3
+
+    def stand_in(world, qpos, qvel, ctrl):  # the physics as a cheap pure-JAX function of the same shapes
+        q = qpos + 1e-3 * jnp.pad(ctrl, (0, nq - ctrl.shape[0]))
+        return q, q, 0.99 * qvel, jnp.zeros((), bool)
+
+    def no_op_host(packed):
+        lead = packed.shape[:-1]
+        return (np.zeros(lead + (nq,), np.float32), np.zeros(lead + (nq,), np.float32),
+                np.zeros(lead + (nv,), np.float32), np.zeros(lead, bool))
+
+    real_host = phys._host_step
+    phys._host_step = no_op_host
+    try:
+        callback_ms = per_step_ms(phys.step)
+    finally:
+        phys._host_step = real_host
+    jax_ms = per_step_ms(stand_in)
+
+    spent = {"host": [], "sync": [], "rollout": []}
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            spent[name].append(time.perf_counter() - t0)
+            return out
+        return wrapper
+
+    real_sync, real_rollout = phys._sync_worlds, phys._rollout
+    phys._host_step, phys._sync_worlds = timed("host", real_host), timed("sync", real_sync)
+    phys._rollout = type("TimedRollout", (), {"rollout": staticmethod(timed("rollout", real_rollout.rollout))})()
+    try:
+        total_ms = per_step_ms(phys.step)
+    finally:
+        phys._host_step, phys._sync_worlds, phys._rollout = real_host, real_sync, real_rollout
+    calls = repeats * steps  # the timed calls are the last ones
+    host, sync, roll = (statistics.median(spent[k][-calls:]) * 1e3 for k in ("host", "sync", "rollout"))
+    return {"total": total_ms, "jax_side": jax_ms, "callback_entry_exit": max(callback_ms - jax_ms, 0.0),
+            "world_sync": sync, "state_packing": max(host - sync - roll, 0.0), "rollout": roll,
+            "host_total": host}
 
 
 if __name__ == "__main__":

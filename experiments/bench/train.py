@@ -419,9 +419,16 @@ def phase_split(config, study_res, repeats, log):
             legacy_t.append(_timed(legacy, legacy_agent, traj, critic, carry.key)[1])
     rollout_s, update_s = _median(roll_t), _median(up0_t)
     eval_s_per_update = study_res["eval_s"] / config.eval_every
+    limits = {"cpu_backend": None, "raw": None}
+    if config.env.resolved_backend() == "mujoco":
+        from experiments.bench import env as bench_env
+
+        limits = bench_env.cpu_limits(study_lib.get_env(config.env), config.num_envs, config.rollout_steps,
+                                      repeats, per_step_calls=False)
     total = rollout_s + update_s + eval_s_per_update
     res = {
         "env_policy_steps_per_s": config.batch_size / rollout_s,
+        "cpu_backend_policy_steps_per_s": limits["cpu_backend"], "raw_mujoco_policy_steps_per_s": limits["raw"],
         "rollout_s": rollout_s, "update_s": update_s, "eval_s_per_update": eval_s_per_update,
         "iteration_s": total,
         "rollout_frac": rollout_s / total, "update_frac": update_s / total, "eval_frac": eval_s_per_update / total,
@@ -436,6 +443,10 @@ def phase_split(config, study_res, repeats, log):
     up_ref = res["update_s_task5"] if up5_t else update_s
     res["head_per_step_over_session"] = res["update_s_head_per_step"] / up_ref if legacy_t else None
     res["overhead_s_per_update"] = res["chunk_s_per_update"] - rollout_s - update_s
+    if limits["raw"]:
+        log(f"  the limit at this batch: the env alone (CPU backend, random actions) {limits['cpu_backend']:.0f} "
+            f"policy steps/s, raw MuJoCo C {limits['raw']:.0f}; the trainer's rollout "
+            f"{res['env_policy_steps_per_s'] / limits['cpu_backend']:.2f}x the env alone")
     log(f"  per update: rollout {rollout_s:.3f} s ({res['rollout_frac']:.0%}), update {update_s:.3f} s "
         f"({res['update_frac']:.0%}), evaluation {eval_s_per_update:.3f} s ({res['eval_frac']:.0%}); the chunk "
         f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s)")
@@ -780,6 +791,12 @@ def run(args, config, peer_config, log=print) -> dict:
         "env_policy_steps_per_s": _r(split["env_policy_steps_per_s"], 1),
         "train_policy_steps_per_s": _r(train_rate, 1),
         "train_over_env": _r(train_rate / split["env_policy_steps_per_s"]),
+        "cpu_backend_policy_steps_per_s": _r(split["cpu_backend_policy_steps_per_s"], 1),
+        "raw_mujoco_policy_steps_per_s": _r(split["raw_mujoco_policy_steps_per_s"], 1),
+        "cpu_backend_over_raw": _r(split["cpu_backend_policy_steps_per_s"] / split["raw_mujoco_policy_steps_per_s"])
+        if split["raw_mujoco_policy_steps_per_s"] else None,
+        "rollout_over_cpu_backend": _r(split["env_policy_steps_per_s"] / split["cpu_backend_policy_steps_per_s"])
+        if split["cpu_backend_policy_steps_per_s"] else None,
         "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
         "rollout_s": _r(split["rollout_s"]), "update_s": _r(split["update_s"]),
         "eval_s_per_update": _r(split["eval_s_per_update"]), "iteration_s": _r(split["iteration_s"]),

@@ -1,0 +1,37 @@
+"""experiments.bench.env's pieces: the CPU backend's limits and its per-step profile, on a tiny batch."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
+from experiments.bench import env as bench_env
+
+
+def test_profile_splits_a_step_and_leaves_the_physics_as_it_was():
+    env = DoorEnv(EnvConfig(backend="mujoco", threads=1))
+    step = jax.jit(jax.vmap(env.step))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(2), 3), jnp.arange(3), jnp.arange(3))
+    a = jnp.full((3, ACTION_DIM), 0.2, jnp.float32)
+    before = np.asarray(step(s, a).obs)
+    host, sync, rollout = env._cpu._host_step, env._cpu._sync_worlds, env._cpu._rollout
+
+    prof = bench_env.profile_cpu_step(env, batch=3, steps=2, repeats=1)
+    assert set(prof) == {"total", "jax_side", "callback_entry_exit", "world_sync", "state_packing", "rollout",
+                         "host_total"}
+    assert all(math.isfinite(v) and v >= 0 for v in prof.values())
+    assert prof["rollout"] > 0 and prof["total"] > 0
+    assert prof["world_sync"] + prof["rollout"] <= prof["host_total"]
+    # the wrappers are gone: the same methods, and a new program steps to the same numbers
+    assert (env._cpu._host_step, env._cpu._sync_worlds, env._cpu._rollout) == (host, sync, rollout)
+    np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(env.step))(s, a).obs), before)
+
+
+def test_cpu_limits_measure_the_backend_and_raw_mujoco_on_the_same_batch():
+    env = DoorEnv(EnvConfig(backend="mujoco", threads=1))
+    lim = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1)
+    assert set(lim) == {"cpu_backend", "cpu_backend_compile_s", "raw", "raw_per_step_calls"}
+    assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls"))
+    assert bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, per_step_calls=False)["raw_per_step_calls"] is None
