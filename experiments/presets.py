@@ -32,6 +32,8 @@ class Preset:
     hnppo_hnet_init: str | None = None
     hnppo_update_rule: str | None = None
     hnppo_task_start: str | None = None
+    hnppo_chunk_size: int | None = None  # a chunked (compact) hypernetwork (hnppo_jax/hypernet.py)
+    hnppo_hypernet_hidden: tuple[int, ...] | None = None
     # HN-PPO's loss (None: the paper's, hnppo.HNPPO_LOSS): a hnppo.ppo.PPOLossConfig
     hnppo_loss: object | None = None
     # The task protocol run_cl takes when --protocol is not given (hnppo_jax.protocol.PROTOCOLS). A preset
@@ -64,10 +66,23 @@ CPU = Preset("cpu", num_envs=128, rollout_steps=128, updates_per_task=(144,) * 6
                  "1e-3, clip 0.5, and PPO's loss on the generated network; fresh critic lr 1e-3); throughput: "
                  "python -m experiments.bench.train (docs/BENCHMARKS.md).")
 
+# compact: the cpu preset's budget, batch and optimizer with HN-PPO as the paper means it: the paper's update
+# rule (a regularized lookahead step that trains every hypernetwork layer and the embeddings), the torch
+# init, the drawn task start, and a chunked hypernetwork (von Oswald et al., ICLR 2020) of hidden (64, 64)
+# and chunks of 256: 22,232 trainable numbers, fewer than the six tasks' networks it generates (a compression
+# ratio of 0.34). A drawn start leaves no earlier network to restart from, so its protocol is the paper's.
+# Why: docs/DECISIONS.md, "A compact hypernetwork (chunked)".
+COMPACT = dataclasses.replace(
+    CPU, name="compact", hnppo_hnet_init="torch", hnppo_update_rule="paper", hnppo_task_start="drawn",
+    hnppo_chunk_size=256, hnppo_hypernet_hidden=(64, 64), protocol="paper",
+    doc="HN-PPO as the paper means it on the cpu preset's budget: the paper's regularized lookahead rule, torch "
+        "init, drawn start and a chunked hypernetwork of 22,232 numbers (ratio 0.34 to six tasks' networks); "
+        "paper protocol.")
+
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
                eval_every=1, eval_worlds=2, episode_length=16)
 
-PRESETS = {p.name: p for p in (PAPER, CPU, SMOKE)}
+PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, SMOKE)}
 
 CPU_COST = CPU.doc

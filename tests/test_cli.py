@@ -254,6 +254,29 @@ def test_every_option_of_the_user_programs_says_what_it_does(program, capsys):
     assert exc.value.code == 0 and all(a.option_strings[0] in text for a in options)
 
 
+def test_the_compact_preset_is_the_compact_runs_flags():
+    """--preset compact builds the config that docs/runs/compact-torch-0-1-3s ran with flags on the cpu preset
+    (its study.json records it), and its hypernetwork is smaller than the six networks it generates."""
+    import dataclasses
+    from pathlib import Path
+
+    from hnppo_jax.footprint import kept_after_training
+    from hnppo_jax.study import study_identity, study_record
+
+    compact = _config("--method", "hnppo", "--preset", "compact")
+    flags = _config("--method", "hnppo", "--protocol", "paper", "--update-rule", "paper", "--hnet-init", "torch",
+                    "--task-start", "drawn", "--chunk-size", "256", "--hypernet-hidden", "64,64")
+    assert compact == flags
+    run = Path(__file__).resolve().parents[1] / "docs/runs/compact-torch-0-1-3s"
+    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
+    mine = study_identity(study_record(compact, [0, 1], [1, 27182, 31415], preset="compact"))["config"]
+    assert mine == recorded
+    kept = kept_after_training(mine, 6)
+    assert kept["numbers"] == 22_232 + 6 * 8 and kept["compression_ratio"] < 1
+    ppo, ppo_cpu = _config("--method", "ppo", "--preset", "compact"), _config("--method", "ppo", "--protocol", "paper")
+    assert dataclasses.replace(ppo, hnppo=ppo_cpu.hnppo) == ppo_cpu  # the baselines: the cpu preset's, paper protocol
+
+
 def test_named_presets_are_frozen():
     """A preset's meaning never changes under its name (a changed one gets a new name, as protocols do): the
     entries as defined, its HN-PPO fields left at None where the paper's defaults apply."""
@@ -266,7 +289,7 @@ def test_named_presets_are_frozen():
         d.pop("doc")
         return {k: v for k, v in d.items() if v is not None}
 
-    assert set(PRESETS) == {"paper", "cpu", "smoke"}
+    assert set(PRESETS) == {"paper", "cpu", "compact", "smoke"}
     assert fields("paper") == {"name": "paper", "num_envs": 8, "rollout_steps": 4096,
                                "updates_per_task": (366, 366, 366, 366, 732, 732), "epochs": 10,
                                "minibatches": 256, "eval_every": 6, "eval_worlds": 100, "episode_length": 128,
@@ -280,6 +303,10 @@ def test_named_presets_are_frozen():
                                             "value_clip": None, "normalize_advantages": False,
                                             "mean_bound_coef": 0.0},
                              "protocol": "adaptive"}
+    compact = {**fields("cpu"), "name": "compact", "hnppo_hnet_init": "torch", "hnppo_update_rule": "paper",
+               "hnppo_task_start": "drawn", "hnppo_chunk_size": 256, "hnppo_hypernet_hidden": (64, 64),
+               "protocol": "paper"}
+    assert fields("compact") == compact
     assert fields("smoke") == {"name": "smoke", "num_envs": 4, "rollout_steps": 16, "updates_per_task": (2,) * 6,
                                "epochs": 1, "minibatches": 2, "eval_every": 1, "eval_worlds": 2, "episode_length": 16,
                                "protocol": "paper"}
