@@ -12,6 +12,10 @@ rewritten only when the world parameters of that slot changed since the last cal
 writes almost nothing on the host. With the seeds sharded over several local devices each device calls
 in with its own envs: a slot then keeps one copy per device (`_sync_worlds`).
 
+Cost: the callback's inputs cross as one packed float32 array (JAX pays per callback argument), and the
+host arrays of the rollout are allocated once per batch size. Where the remaining time goes (the rollout
+itself, the callback's entry and exit, the JAX side): `python -m experiments.bench.env`, docs/BENCHMARKS.md.
+
 Determinism: each env's rollout starts from its (qpos, qvel) with a zero solver warm start, so results do
 not depend on which thread ran which env. MuJoCo C resets a simulation itself when its accelerations blow
 up; the env's finiteness and speed checks then see a restarted (finite) state, not a NaN.
