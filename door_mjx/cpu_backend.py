@@ -144,6 +144,12 @@ class BatchedMujocoPhysics:
             self._bufs[n] = bufs
         return bufs
 
+    def _chunk(self, n: int) -> int:
+        """Envs per thread-pool task: two tasks per thread. mujoco.rollout's default (n / (10 threads))
+        pays its per-task overhead five times as often; at 128 envs on 2 threads, 32 steps about 10% more
+        envs per second (docs/BENCHMARKS.md). Which thread runs an env does not change its numbers."""
+        return max(1, -(-n // (2 * self.threads)))
+
     def _host_step(self, packed):
         with self._lock:
             nq, nv, nu = self.base.nq, self.base.nv, self.base.nu
@@ -160,7 +166,7 @@ class BatchedMujocoPhysics:
             self._rollout.rollout(models, self._datas, b["state"], b["control"],
                                   control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
                                   nstep=self.physics.substeps, initial_warmstart=b["warmstart"], state=b["out"],
-                                  sensordata=b["sensordata"])
+                                  sensordata=b["sensordata"], chunk_size=self._chunk(n))
             out = b["out"]
             # MuJoCo C resets a simulation whose state went bad (time restarts at 0): report it as diverged.
             bad_input = ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1))
