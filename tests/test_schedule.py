@@ -320,7 +320,8 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
                                             ("hnppo", "hnppo-heldout-0-5-3s"), ("ppo-stored", "ppo-stored-heldout-0-5-3s"),
                                             ("hnppo-fc", "hnppo-fc-heldout-0-5-3s"),
                                             ("ppo-finetune", "ppo-finetune-heldout-0-5-3s"),
-                                            ("ppo", "ppo-heldout-0-5-3s")])
+                                            ("ppo", "ppo-heldout-0-5-3s"),
+                                            ("hnppo-fresh", "hnppo-fresh-heldout-0-5-3s")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol, replayed on each committed study's training curves, ends every task and restarts
