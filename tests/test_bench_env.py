@@ -32,6 +32,8 @@ def test_profile_splits_a_step_and_leaves_the_physics_as_it_was():
 def test_cpu_limits_measure_the_backend_and_raw_mujoco_on_the_same_batch():
     env = DoorEnv(EnvConfig(backend="mujoco", threads=1))
     lim = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1)
-    assert set(lim) == {"cpu_backend", "cpu_backend_compile_s", "raw", "raw_per_step_calls"}
-    assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls"))
-    assert bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, per_step_calls=False)["raw_per_step_calls"] is None
+    assert set(lim) == {"cpu_backend", "cpu_backend_compile_s", "raw", "raw_per_step_calls",
+                        "raw_per_step_calls_default_chunk"}
+    assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls", "raw_per_step_calls_default_chunk"))
+    off = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, per_step_calls=False)
+    assert off["raw_per_step_calls"] is None and off["raw_per_step_calls_default_chunk"] is None
