@@ -246,6 +246,7 @@ def test_same_numbers_names_the_keys_that_differ_and_refuses_an_unknown_commit(c
 
     assert same_numbers.compare({"a": 1, "b": [1, 2]}, {"a": 1, "b": [1, 2]}) == []
     assert same_numbers.compare({"a": 1, "b": [1, 2]}, {"a": 2, "b": [1, 2], "c": 0}) == ["a", "c"]
+    assert same_numbers.after_over_before(200.0, 100.0) == 0.5 and same_numbers.after_over_before(None, 1.0) is None
     with pytest.raises(SystemExit) as exc:
         same_numbers.main(["--before", "no-such-revision-xyz"])
     assert exc.value.code == 2 and "not a commit" in capsys.readouterr().err

@@ -5,9 +5,10 @@ tree, and compare their results.json (everything but the wall time).
         [--seeds 1,2] [--preset smoke] [--protocol paper] [--out-root /tmp/same-numbers]
 
 The commit's code is checked out with ``git worktree`` into ``--out-root/code-REV`` and run from there, so
-each side imports its own packages. Prints one line per method (``identical``, or the keys that differ) and
-a JSON summary; exits 1 if any method's numbers differ. For a refactor's "behaviour unchanged" check, and
-for a speed change's "the same numbers" (docs/BENCHMARKS.md).
+each side imports its own packages. Prints one line per method (``identical``, or the keys that differ, and
+each side's wall time: the two studies run one after the other on one machine, so for a speed change the
+ratio is its measured effect) and a JSON summary; exits 1 if any method's numbers differ. For a refactor's
+"behaviour unchanged" check, and for a speed change's "the same numbers" (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -30,14 +31,17 @@ def _study(code: Path, method: str, args, out: Path) -> dict:
     if (code / "hnppo_jax" / "tensorboard.py").is_file():  # a commit from before the curves has no such flag
         cmd.append("--no-tensorboard")
     subprocess.run(cmd, cwd=code, check=True)
-    results = json.loads((out / "results.json").read_text())
-    results.pop("wall_time_s", None)
-    return results
+    return json.loads((out / "results.json").read_text())
 
 
 def compare(before: dict, after: dict) -> list[str]:
     """The top-level keys whose values differ (a key only one side has counts)."""
     return sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k))
+
+
+def after_over_before(before, after):
+    """The wall-time ratio, or None when either study recorded none."""
+    return after / before if before and after else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,9 +76,14 @@ def main(argv=None) -> int:
         studies = args.out_root / "studies"
         before = _study(code, method, args, studies / f"before-{method}")
         after = _study(ROOT, method, args, studies / f"after-{method}")
+        walls = before.pop("wall_time_s", None), after.pop("wall_time_s", None)
         differ = compare(before, after)
         summary["methods"][method] = differ
-        print(f"{method}: " + ("identical" if not differ else "DIFFERENT in " + ", ".join(differ)))
+        summary.setdefault("wall_s", {})[method] = {"before": walls[0], "after": walls[1],
+                                                   "after_over_before": after_over_before(*walls)}
+        ratio = summary["wall_s"][method]["after_over_before"]
+        print(f"{method}: " + ("identical" if not differ else "DIFFERENT in " + ", ".join(differ))
+              + (f"; wall time {walls[0]:.1f} s before, {walls[1]:.1f} s after ({ratio:.2f}x)" if ratio else ""))
     print(json.dumps(summary))
     return 1 if any(summary["methods"].values()) else 0
 
