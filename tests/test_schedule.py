@@ -321,7 +321,8 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
                                             ("hnppo-fc", "hnppo-fc-heldout-0-5-3s"),
                                             ("ppo-finetune", "ppo-finetune-heldout-0-5-3s"),
                                             ("ppo", "ppo-heldout-0-5-3s"),
-                                            ("hnppo-fresh", "hnppo-fresh-heldout-0-5-3s")])
+                                            ("hnppo-fresh", "hnppo-fresh-heldout-0-5-3s"),
+                                            ("hnppo-fc-beta0", "hnppo-fc-beta0-heldout-0-5-3s")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol, replayed on each committed study's training curves, ends every task and restarts
@@ -339,7 +340,9 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
     last = len(recorded["tasks"]) - 1
     assert branch._fired_restarts_start(config, recorded, last) == branch._fired_restarts_start(study_config, recorded, last)
-    assert study_lib.study_identity(json.loads((run / "study.json").read_text()))["config"]["method"] == method
+    identity = study_lib.study_identity(json.loads((run / "study.json").read_text()))["config"]
+    assert identity["method"] == config.method  # hnppo-fc-beta0 is hnppo-fc at beta 0
+    assert "hnppo" not in identity or identity["hnppo"]["beta"] == config.hnppo.beta
 
 
 def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
