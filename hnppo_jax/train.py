@@ -416,35 +416,46 @@ def make_rollout(config: TrainConfig, env: DoorEnv | None = None) -> Callable:
     return rollout
 
 
+def rollout_batch(config: TrainConfig, traj: Transition, critic) -> PPOBatch:
+    """The rollout as one flat PPO batch: GAE (every episode end a time-limit truncation, bootstrapped with
+    ``critic``'s value of the episode's final observation; ``critic`` is the one the rollout used) and the
+    advantages normalized over the whole rollout."""
+    next_values = critic_apply(critic, traj.final_obs)
+    ended = traj.done > 0
+    advantages, returns = compute_gae(traj.reward, traj.value, next_values, ended, ended,
+                                      config.gamma, config.gae_lambda)
+    advantages = normalize_advantages(advantages)
+    flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
+    return PPOBatch(obs=flat(traj.obs), actions=flat(traj.action), old_log_probs=flat(traj.log_prob),
+                    old_values=flat(traj.value), advantages=flat(advantages), returns=flat(returns))
+
+
+def epoch_minibatches(config: TrainConfig, batch: PPOBatch, key: jax.Array) -> tuple[jax.Array, PPOBatch]:
+    """``(next key, minibatches)``: one epoch's permutation of ``batch`` drawn from ``key``, cut into
+    ``[minibatches, batch_size / minibatches, ...]``."""
+    n_mb = config.minibatches
+    mb_size = config.batch_size // n_mb
+    key, k_perm = jax.random.split(key)
+    perm = jax.random.permutation(k_perm, config.batch_size)
+    return key, jax.tree_util.tree_map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
+
+
 def make_learn(config: TrainConfig, agent: Agent | None = None) -> Callable:
     """``learn(agent_state, traj, critic, key) -> (agent_state, metrics)``: the update on one rollout.
 
-    GAE (every episode end a time-limit truncation, bootstrapped with ``critic``'s value of the episode's
-    final observation; ``critic`` is the one the rollout used), advantages normalized over the whole rollout,
-    then ``epochs`` x ``minibatches`` steps of the agent's update, each epoch on a fresh permutation drawn
-    from ``key``. Metrics: the minibatch steps' means (``loss``, ``policy_loss``, ``value_loss``,
-    ``entropy``, ``approx_kl``, ``grad_norm``) and ``nonfinite_updates`` (skipped steps). ``agent``: the
-    method's (:func:`make_agent`) unless given.
+    :func:`rollout_batch`, then ``epochs`` x ``minibatches`` steps of the agent's update, each epoch on
+    :func:`epoch_minibatches` of a key split from ``key``. Metrics: the minibatch steps' means (``loss``,
+    ``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl``, ``grad_norm``) and ``nonfinite_updates``
+    (skipped steps). ``agent``: the method's (:func:`make_agent`) unless given.
     """
     agent = make_agent(config) if agent is None else agent
-    n_mb = config.minibatches
-    mb_size = config.batch_size // n_mb
 
     def learn(agent_state, traj: Transition, critic, key):
-        next_values = critic_apply(critic, traj.final_obs)
-        ended = traj.done > 0
-        advantages, returns = compute_gae(traj.reward, traj.value, next_values, ended, ended,
-                                          config.gamma, config.gae_lambda)
-        advantages = normalize_advantages(advantages)
-        flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
-        batch = PPOBatch(obs=flat(traj.obs), actions=flat(traj.action), old_log_probs=flat(traj.log_prob),
-                         old_values=flat(traj.value), advantages=flat(advantages), returns=flat(returns))
+        batch = rollout_batch(config, traj, critic)
 
         def epoch(c, _):
             working, key = c
-            key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, config.batch_size)
-            mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
+            key, mbs = epoch_minibatches(config, batch, key)
             working, m = jax.lax.scan(agent.update, working, mbs)
             return (working, key), m
 

@@ -78,7 +78,8 @@ POSITIVE = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_en
             "update_frac", "eval_frac", "chunk_s_per_update", "update_s_task0", "chunk_s_1_seed",
             "chunk_s_n_seeds", "wall_3_seeds_over_1", "wall_n_seeds_over_1", "compile_n_seeds_s",
             "six_task_wall_s", "cpu_backend_policy_steps_per_s", "raw_mujoco_policy_steps_per_s",
-            "cpu_backend_over_raw", "rollout_over_cpu_backend", "update_step_ms", "update_step_bytes", "machine_copy_gbps", "update_step_floor_ms",
+            "cpu_backend_over_raw", "rollout_over_cpu_backend", "learn_batch_s", "learn_shuffle_s",
+            "update_step_ms", "update_step_bytes", "machine_copy_gbps", "update_step_floor_ms",
             "update_step_over_floor", "update_step_min_bytes", "update_step_over_fused_floor", "ppo_update_step_ms",
             "update_step_over_ppo")
 REQUIRED = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_env", "compiles_for_six_tasks",

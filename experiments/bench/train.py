@@ -18,7 +18,10 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    jitted program built from the trainer's own builders: the rollout (``train.make_rollout``: the
    ``num_envs x rollout_steps`` scan with ``auto_reset_step``, the agent's actor and critic held fixed; this
    is also ``env_policy_steps_per_s``), the update (``train.make_learn``: the bootstrap values, GAE,
-   advantage normalization and ``epochs x minibatches`` agent updates on one batch), and the evaluation of
+   advantage normalization and ``epochs x minibatches`` agent updates on one batch; its pieces before the
+   steps timed on their own: ``learn_batch_s``, ``learn_shuffle_s``, and ``learn_steps_s`` the rest), the
+   env alone and raw MuJoCo C at the same batch (``cpu_backend_over_raw``, ``rollout_over_cpu_backend``,
+   from ``experiments.bench.env.cpu_limits``), and the evaluation of
    phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
    (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
    ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
@@ -266,6 +269,27 @@ def _split_programs(config, env):
     return jax.jit(jax.vmap(rollout, in_axes=(0, None, None))), jax.jit(jax.vmap(train.make_learn(config)))
 
 
+def _learn_pieces(config, traj, critic, key, repeats):
+    """Seconds of the update's two pieces before its minibatch steps, each its own jitted program vmapped
+    over seeds as the update is: ``train.rollout_batch`` (GAE and the flat batch) and the ``epochs``
+    shuffles of ``train.epoch_minibatches`` (medians of ``repeats`` calls after a warm-up)."""
+    import jax
+
+    from hnppo_jax import train
+
+    batch_program = jax.jit(jax.vmap(lambda t, c: train.rollout_batch(config, t, c)))
+
+    def shuffles(batch, k):
+        return jax.lax.scan(lambda k, _: train.epoch_minibatches(config, batch, k), k, None, length=config.epochs)[1]
+
+    shuffle_program = jax.jit(jax.vmap(shuffles))
+    batch = _block(batch_program(traj, critic))
+    _block(shuffle_program(batch, key))
+    batch_t = [_timed(batch_program, traj, critic)[1] for _ in range(repeats)]
+    shuffle_t = [_timed(shuffle_program, batch, key)[1] for _ in range(repeats)]
+    return _median(batch_t), _median(shuffle_t)
+
+
 def _learn_head_per_step(config):
     """make_learn with the output rule's head written at every minibatch step (``hnppo.make_update_step``,
     the trainer's path before the head session), jitted and vmapped as :func:`_split_programs`' learn."""
@@ -418,6 +442,7 @@ def phase_split(config, study_res, repeats, log):
         if legacy is not None:
             legacy_t.append(_timed(legacy, legacy_agent, traj, critic, carry.key)[1])
     rollout_s, update_s = _median(roll_t), _median(up0_t)
+    batch_s, shuffle_s = _learn_pieces(config, traj, critic, carry.key, repeats)
     eval_s_per_update = study_res["eval_s"] / config.eval_every
     limits = {"cpu_backend": None, "raw": None}
     if config.env.resolved_backend() == "mujoco":
@@ -434,6 +459,9 @@ def phase_split(config, study_res, repeats, log):
         "rollout_frac": rollout_s / total, "update_frac": update_s / total, "eval_frac": eval_s_per_update / total,
         "chunk_s_per_update": study_res["chunk_s"] / config.eval_every,
         "update_s_task0": update_s,
+        # the update's pieces (task 0): the flat batch with GAE, the epochs' shuffles, and the rest (the steps)
+        "learn_batch_s": batch_s, "learn_shuffle_s": shuffle_s,
+        "learn_steps_s": update_s - batch_s - shuffle_s,
         "update_s_task5": _median(up5_t) if up5_t else None,
         "update_cost_task5_over_task0": (_median(up5_t) / update_s) if up5_t else None,
         # the output rule's update with the head written at every minibatch step (before the head session),
@@ -450,6 +478,8 @@ def phase_split(config, study_res, repeats, log):
     log(f"  per update: rollout {rollout_s:.3f} s ({res['rollout_frac']:.0%}), update {update_s:.3f} s "
         f"({res['update_frac']:.0%}), evaluation {eval_s_per_update:.3f} s ({res['eval_frac']:.0%}); the chunk "
         f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s)")
+    log(f"  the update's pieces: the batch with GAE {batch_s:.3f} s, the {config.epochs} epochs' shuffles "
+        f"{shuffle_s:.3f} s, the {config.epochs * config.minibatches} minibatch steps {res['learn_steps_s']:.3f} s")
     if legacy_t:
         log(f"  the same update writing the head at every minibatch step: {res['update_s_head_per_step']:.3f} s "
             f"({res['head_per_step_over_session']:.2f}x the head session's)")
@@ -799,6 +829,8 @@ def run(args, config, peer_config, log=print) -> dict:
         if split["cpu_backend_policy_steps_per_s"] else None,
         "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
         "rollout_s": _r(split["rollout_s"]), "update_s": _r(split["update_s"]),
+        "learn_batch_s": _r(split["learn_batch_s"]), "learn_shuffle_s": _r(split["learn_shuffle_s"]),
+        "learn_steps_s": _r(split["learn_steps_s"]),
         "eval_s_per_update": _r(split["eval_s_per_update"]), "iteration_s": _r(split["iteration_s"]),
         "rollout_frac": _r(split["rollout_frac"]), "update_frac": _r(split["update_frac"]),
         "eval_frac": _r(split["eval_frac"]), "chunk_s_per_update": _r(split["chunk_s_per_update"]),
