@@ -110,22 +110,16 @@ class BatchedMujocoPhysics:
                 [self._worlds, np.full((self.ways, n - have, flat.shape[1]), np.nan, np.float32)], 1)
             self._last_used = np.concatenate([self._last_used, np.zeros((self.ways, n - have), np.int64)], 1)
         self._calls += 1
-        if self.ways == 1:  # the common case, without the [ways, n, k] comparison's temporaries
-            changed = np.flatnonzero(np.any(self._worlds[0, :n] != flat, axis=1))
-            way = np.zeros(n, np.int64)
-        else:
-            match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
-            hit = match.any(0)
-            way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
-            changed = np.flatnonzero(~hit)
+        match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
+        hit = match.any(0)
+        way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
+        changed = np.flatnonzero(~hit)
         for i in changed:
             scene_lib.apply_world_mujoco(self._models[way[i]][i], self._unpack_world(flat[i]), self.ids,
                                          self.physics)
         if changed.size:
             self._worlds[way[changed], changed] = flat[changed]
         self._last_used[way, np.arange(n)] = self._calls
-        if self.ways == 1:
-            return self._models[0][:n]
         return [self._models[w][i] for i, w in enumerate(way)]
 
     def _buffers(self, n: int) -> dict[str, np.ndarray]:
@@ -145,9 +139,9 @@ class BatchedMujocoPhysics:
         return bufs
 
     def _chunk(self, n: int) -> int:
-        """Envs per thread-pool task: two tasks per thread. mujoco.rollout's default (n / (10 threads))
-        pays its per-task overhead five times as often; at 128 envs on 2 threads, 32 steps about 10% more
-        envs per second (docs/BENCHMARKS.md). Which thread runs an env does not change its numbers."""
+        """Envs per thread-pool task: two tasks per thread, where mujoco.rollout's default (n / (10
+        threads)) pays its per-task overhead five times as often (measured: docs/BENCHMARKS.md, "Where the
+        CPU backend's time goes"). Which thread runs an env does not change its numbers."""
         return max(1, -(-n // (2 * self.threads)))
 
     def _host_step(self, packed):
