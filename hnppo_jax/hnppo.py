@@ -41,7 +41,11 @@ LossFn = Callable[[Params, Params, Any], tuple[jax.Array, dict]]
 HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss="clipped_mse")
 
 UPDATE_RULES = ("paper", "output")
-TASK_STARTS = ("drawn", "previous", "previous-output-reset", "previous-shrink-perturb", "transfer-gated")
+TASK_STARTS = ("drawn", "previous", "previous-output-reset", "previous-shrink-perturb", "transfer-gated",
+               "previous-embedding")
+# The starts that only choose the new task's embedding (theta unchanged), so that any hypernetwork can take
+# them, a chunked one included; the others solve the output layer for the new task.
+EMBEDDING_STARTS = ("drawn", "previous-embedding")
 CRITIC_STARTS = ("previous", "reset")
 
 
@@ -85,6 +89,10 @@ class HNPPOConfig:
     already opens the new task (deterministic success on ``transfer_worlds`` fresh training worlds of it at
     least ``transfer_threshold``), else ``previous-output-reset``; the trainer measures that success and
     passes it to :func:`start_task`, and ``state.start_transfer`` records it (-1 at the first task).
+    ``previous-embedding``: the new task's embedding is a copy of the previous task's, theta unchanged, so
+    the new task generates exactly the previous task's network; unlike ``previous`` it solves nothing, so a
+    chunked hypernetwork can take it, and it needs the paper rule (the embeddings train apart; the output
+    rule keeps them fixed, and two tasks on one embedding cannot be held apart).
     Why each start: docs/DECISIONS.md, "Task starts".
 
     ``critic_start`` (the generated critic at a new task, with a task start other than ``drawn``):
@@ -154,9 +162,9 @@ class HNPPOConfig:
         if self.critic_start == "reset" and not self.generated_critic:
             raise ValueError("HNPPOConfig.critic_start='reset' resets the generated critic; without one "
                              "(HN-PPO+fc) the critic is fresh at every task already")
-        if self.critic_start == "reset" and self.task_start == "drawn":
+        if self.critic_start == "reset" and self.task_start in EMBEDDING_STARTS:
             raise ValueError("HNPPOConfig.critic_start='reset' needs a task start that writes the new task's "
-                             "network (previous, previous-output-reset, transfer-gated), not 'drawn'")
+                             f"network (previous, previous-output-reset, transfer-gated), not {self.task_start!r}")
         if isinstance(self.transfer_threshold, bool) or not (
                 isinstance(self.transfer_threshold, (int, float)) and 0.0 <= self.transfer_threshold <= 1.0):
             raise ValueError(f"HNPPOConfig.transfer_threshold must be a success rate in [0, 1], "
@@ -178,9 +186,13 @@ class HNPPOConfig:
                              "hypernetwork has one per chunk: use update_rule='paper'")
         if spec.chunked and self.hnet_init != "torch":
             raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch', not {self.hnet_init!r}")
-        if spec.chunked and self.task_start != "drawn":
-            raise ValueError("HNPPOConfig: a chunked hypernetwork starts a task at its drawn embedding (the other "
-                             f"starts solve the output layer for one task), not {self.task_start!r}")
+        if spec.chunked and self.task_start not in EMBEDDING_STARTS:
+            raise ValueError(f"HNPPOConfig: a chunked hypernetwork starts a task at an embedding ({EMBEDDING_STARTS}; "
+                             f"the other starts solve the output layer for one task), not {self.task_start!r}")
+        if self.task_start == "previous-embedding" and self.update_rule != "paper":
+            raise ValueError("HNPPOConfig: task_start='previous-embedding' gives the new task the previous task's "
+                             "embedding; the output rule never trains embeddings, so the two would stay one: "
+                             "use update_rule='paper'")
 
     @property
     def hypernet_spec(self) -> HypernetSpec:
@@ -318,11 +330,15 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     task_id = jnp.asarray(task_id, jnp.int32)
     emb_key, critic_key = jax.random.split(key)
     drawn = jax.random.normal(emb_key, (config.embedding_dim,), jnp.float32)
+    if config.task_start == "previous-embedding":
+        last = jnp.maximum(task_id - 1, 0)
+        src = last if source is None else jnp.clip(jnp.asarray(source, jnp.int32), 0, last)
+        drawn = jnp.where(task_id > 0, state.embeddings[src], drawn)
     row = jnp.where(state.embedding_initialized[task_id], state.embeddings[task_id], drawn)
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
     theta = state.theta
-    if config.task_start != "drawn":
+    if config.task_start not in EMBEDDING_STARTS:
         if gated:
             transfer = jnp.where(task_id > 0, jnp.asarray(transfer, jnp.float32), -1.0)
             reset_output = transfer < config.transfer_threshold

@@ -125,10 +125,12 @@ class TaskProtocol:
                     raise ValueError(f"protocol {self.name!r}: {method} starts a new agent at every task (a "
                                      f"restart is a new agent too), so it cannot take {field}={getattr(self, field)!r}")
             return
-        if self.critic_reset and task_start == "drawn":
+        from hnppo_jax.hnppo import EMBEDDING_STARTS
+
+        if self.critic_reset and task_start in EMBEDDING_STARTS:
             raise ValueError(f"protocol {self.name!r}: its critic reset writes the new task's critic into a start "
-                             f"that begins at the previous network, and {method}'s task start is 'drawn' (choose "
-                             "another task start, e.g. previous, or another protocol)")
+                             f"that begins at the previous network, and {method}'s task start {task_start!r} only "
+                             "picks an embedding (choose another task start, e.g. previous, or another protocol)")
         carried = method in FINETUNE_METHODS
         if self.restart_start is not None:
             from hnppo_jax.hnppo import TASK_STARTS
@@ -137,8 +139,10 @@ class TaskProtocol:
             if self.restart_start not in allowed:
                 raise ValueError(f"protocol {self.name!r}: {method} cannot take restart_start="
                                  f"{self.restart_start!r}; choose one of {allowed}")
-        if self.restart_source != "previous" and self.restart_task_start(task_start) == "drawn":
-            raise ValueError("restart_source needs a restart start that begins at an earlier network "
+        # 'earlier' begins every restart with the restart start at an earlier network; 'reset-then-earlier'
+        # only its later ones, with the task start (checked below), so its first may be a drawn network.
+        if self.restart_source == "earlier" and self.restart_task_start(task_start) == "drawn":
+            raise ValueError("restart_source='earlier' needs a restart start that begins at an earlier network "
                              "(previous, previous-output-reset, ...), not 'drawn'")
         if self.restart_source == "reset-then-earlier":
             if self.restart_task_start(task_start) == task_start:
@@ -217,7 +221,14 @@ ADAPTIVE = TaskProtocol(name="adaptive", budget_scale=(1.0, 1.0, 5 / 3, 4 / 3, 7
                         carry_budget=True, restart_every=6, restart_check="window-best",
                         restart_start="previous-output-reset", restart_source="reset-then-earlier",
                         critic_reset=True)
-PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE)}
+# adaptive-embedding: adaptive for a hypernetwork that starts a task by its embedding alone (a chunked one,
+# task start previous-embedding): the same budgets, early end, carry and stall check, but the restarts and
+# the critic reset that solve the output layer replaced by what an embedding can do: the first restart of a
+# task begins at a newly drawn embedding (a new network from the same hypernetwork, in place of the output
+# reset), later ones at an earlier task's embedding, and the critic is the one the embedding generates.
+ADAPTIVE_EMBEDDING = dataclasses.replace(ADAPTIVE, name="adaptive-embedding", restart_start="drawn",
+                                         critic_reset=False)
+PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE, ADAPTIVE_EMBEDDING)}
 
 
 def named(name: str) -> TaskProtocol:
