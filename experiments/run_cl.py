@@ -114,7 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", default=None,
                    help=f"the task protocol, one of {', '.join(PROTOCOLS)} (hnppo_jax/protocol.py): paper (the "
                         "preset's fixed budgets, no schedule) or adaptive (budget scale, early end at 0.9 with "
-                        "the budget carried, stall restarts, critic reset); the same for every method. Default: "
+                        "the budget carried, stall restarts, critic reset); the same for every method; "
+                        "adaptive-embedding (adaptive for a hypernetwork that starts a task by its embedding: "
+                        "--task-start previous-embedding, e.g. the compact preset). Default: "
                         "the preset's (cpu: adaptive; paper, smoke: paper), or with --resume the one the study ran")
     p.add_argument("--out", required=True, type=Path, help="the study's folder (study.json, checkpoints, results)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")

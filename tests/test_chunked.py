@@ -67,7 +67,8 @@ def test_the_paper_rule_trains_a_compact_hypernetwork_and_holds_an_earlier_task(
 @pytest.mark.parametrize("kwargs, message", [
     ({"update_rule": "output"}, "use update_rule='paper'"),
     ({"hnet_init": "bias"}, "takes hnet_init='torch'"),
-    ({"task_start": "previous"}, "starts a task at its drawn embedding"),
+    ({"task_start": "previous"}, "starts a task at an embedding"),
+    ({"task_start": "previous-embedding", "critic_start": "reset"}, "needs a task start that writes"),
     ({"chunk_size": -1}, "chunk_size must be an int >= 0"),
 ])
 def test_a_chunked_config_refuses_what_it_cannot_do(kwargs, message):
@@ -107,3 +108,58 @@ def test_bench_train_builds_the_compact_hypernetworks_config():
     spec = config.hnppo.hypernet_spec
     assert (spec.chunk_size, spec.hidden, config.hnppo.update_rule, config.protocol.name) == (256, (64, 64), "paper", "paper")
     assert peer.method == "ppo"
+
+
+def test_the_previous_embedding_start_begins_a_task_at_the_previous_network_and_restarts_from_a_drawn_one():
+    """task_start='previous-embedding' copies the previous (or the source) task's embedding, theta
+    unchanged, so the new task generates exactly that task's network, chunked or dense; the first task has
+    none before it and draws. adaptive-embedding restarts first at a drawn embedding, then at an earlier
+    task's; the output rule, adaptive's output reset and its critic reset are refused."""
+    from hnppo_jax import protocol as protocol_lib
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, start_task, task_params
+
+    for spec_kwargs in ({"hypernet_hidden": (64, 64), "chunk_size": 256}, {"hypernet_hidden": (16,)}):
+        cfg = HNPPOConfig(task_start="previous-embedding", **spec_kwargs)
+        s0 = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+        drawn0 = start_task(hnppo_init(jax.random.PRNGKey(0), dataclasses.replace(cfg, task_start="drawn")), 0,
+                            jax.random.PRNGKey(1), dataclasses.replace(cfg, task_start="drawn"))
+        np.testing.assert_array_equal(s0.embeddings[0], drawn0.embeddings[0])  # task 0: drawn as 'drawn' draws
+        # a trained-looking task 0: move its embedding, then start task 1 and task 2 from task 0
+        s0 = s0.replace(embeddings=s0.embeddings.at[0].add(0.5))
+        s1 = start_task(s0, 1, jax.random.PRNGKey(2), cfg)
+        np.testing.assert_array_equal(s1.embeddings[1], s0.embeddings[0])
+        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), s1.theta, s0.theta))
+        a1, c1 = task_params(s1, 1, cfg)
+        a0, c0 = task_params(s1, 0, cfg)
+        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), (a1, c1), (a0, c0)))
+        s1 = s1.replace(embeddings=s1.embeddings.at[1].add(-1.0))
+        s2 = start_task(s1, 2, jax.random.PRNGKey(3), cfg, source=0)
+        np.testing.assert_array_equal(s2.embeddings[2], s1.embeddings[0])
+        np.testing.assert_array_equal(start_task(s1, 2, jax.random.PRNGKey(3), cfg).embeddings[2], s1.embeddings[1])
+    with pytest.raises(ValueError, match="use update_rule='paper'"):
+        HNPPOConfig(task_start="previous-embedding", update_rule="output", hnet_init="bias")
+    proto = protocol_lib.ADAPTIVE_EMBEDDING
+    assert proto.restart_plan("previous-embedding", 2, 1) == ("drawn", None)
+    assert proto.restart_plan("previous-embedding", 2, 2) == ("previous-embedding", 0)
+    proto.check_method("hnppo", "previous-embedding")
+    with pytest.raises(ValueError, match="other than the task start 'drawn'"):
+        proto.check_method("hnppo", "drawn")
+    with pytest.raises(ValueError, match="only picks an embedding"):
+        protocol_lib.ADAPTIVE.check_method("hnppo", "previous-embedding")
+    with pytest.raises(ValueError, match="cannot take restart_start='drawn'"):
+        proto.check_method("ppo-finetune", "previous")
+
+
+def test_the_cli_takes_the_compact_network_under_adaptive_embedding(capsys):
+    from experiments import run_cl
+
+    parser = run_cl.build_parser()
+    argv = ["--method", "hnppo", "--out", "x", "--preset", "compact", "--task-start", "previous-embedding",
+            "--protocol", "adaptive-embedding"]
+    config = run_cl.build_config(parser.parse_args(argv), parser)
+    assert (config.protocol.name, config.hnppo.task_start, config.hnppo.critic_start) == (
+        "adaptive-embedding", "previous-embedding", "previous")
+    assert config.updates_per_task == (144, 144, 240, 192, 168, 168)
+    with pytest.raises(SystemExit):  # adaptive's output reset and critic reset solve the output layer
+        run_cl.build_config(parser.parse_args([*argv[:-1], "adaptive"]), parser)
+    assert "needs a task start that writes" in capsys.readouterr().err

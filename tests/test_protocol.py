@@ -30,12 +30,14 @@ def test_named_protocols_are_frozen():
         "name": "adaptive", "budget_scale": (1.0, 1.0, 5 / 3, 4 / 3, 7 / 6, 7 / 6), "end_task_at": 0.9,
         "carry_budget": True, "restart_every": 6, "restart_below": 0.01, "restart_check": "window-best",
         "restart_start": "previous-output-reset", "restart_source": "reset-then-earlier", "critic_reset": True}
-    assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive"}
+    assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING) == {
+        **dataclasses.asdict(ADAPTIVE), "name": "adaptive-embedding", "restart_start": "drawn", "critic_reset": False}
+    assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive", "adaptive-embedding"}
     # the cpu preset's budgets, and the smoke preset's, rounded to whole chunks
     assert ADAPTIVE.budgets((144,) * 6, 12) == (144, 144, 240, 192, 168, 168)
     assert ADAPTIVE.budgets((2,) * 6, 1) == (2, 2, 3, 3, 2, 2)
     assert PAPER.budgets((144,) * 6, 12) == (144,) * 6
-    with pytest.raises(ValueError, match="unknown protocol 'x'; choose one of paper, adaptive"):
+    with pytest.raises(ValueError, match="unknown protocol 'x'; choose one of paper, adaptive, adaptive-embedding"):
         protocol_lib.named("x")
 
 
