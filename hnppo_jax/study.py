@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 
 from hnppo_jax.layout import SeedLayout, is_writer, place, seed_program, to_host
+from hnppo_jax.timing import StudyClock, format_split
 
 PER_TASK_EVAL = ("current", "own")
 
@@ -524,7 +525,8 @@ class _Study:
         self.per_task_eval = per_task_eval
         self.label = label or config.method
         self.log = log or (lambda line: None)
-        self.emit = on_progress or (lambda event: None)
+        self.clock = StudyClock()
+        self._on_progress = on_progress or (lambda event: None)
         self.record = record if record is not None else study_record(config, tasks, seeds, per_task_eval,
                                                                      method=self.label)
         self.seeds_arr = place(jnp.asarray(seeds, jnp.uint32), layout)
@@ -575,6 +577,7 @@ class _Study:
             progress = StudyProgress.from_dict(saved, self.config, self.tasks, len(self.seeds))
             self.log(f"[{self.label}] resuming {self.out} after task position {progress.done_tasks - 1}")
         progress.study = self.record
+        self.resumed_after = None if found is None else progress.done_tasks - 1
         if self.writer:
             out = self.out
             try:
@@ -595,9 +598,13 @@ class _Study:
     def train_task(self, agents, pos: int, progress: StudyProgress) -> TaskOutcome:
         """Task ``pos``: its start, then chunks of ``eval_every`` updates, each followed by an evaluation, the
         non-finite guard, and the protocol's early end and stall restarts."""
+        import jax
+
         config, protocol, seeds, label, log = self.config, self.protocol, self.seeds, self.label, self.log
         n_seeds, task = len(seeds), self.tasks[pos]
-        carry, slot = begin_task(config, self.progs, self.reset_envs, self.seeds_arr, agents, pos, task)
+        with self.clock.phase("task starts"):
+            carry, slot = begin_task(config, self.progs, self.reset_envs, self.seeds_arr, agents, pos, task)
+            jax.block_until_ready(carry)
         transfer = getattr(carry.agent, "start_transfer", None)
         transfer = None if transfer is None or pos == 0 else to_host(transfer).tolist()
         if transfer is not None:
@@ -619,16 +626,18 @@ class _Study:
         chunk_steps = config.eval_every * config.batch_size
         for c in range(n_chunks):
             t0 = time.time()
-            carry, m = self.chunk(carry, slot, task)
-            good, ok = self.keep_finite((carry.agent, carry.reward_norm), good)
-            ok = to_host(ok)
+            with self.clock.phase("chunks"):  # the rollouts and updates (the guard's read waits for them)
+                carry, m = self.chunk(carry, slot, task)
+                good, ok = self.keep_finite((carry.agent, carry.reward_norm), good)
+                ok = to_host(ok)
             if not ok.all():
                 carry = carry.replace(agent=good[0], reward_norm=good[1])
                 rollbacks += ~ok
                 log(f"[{label}] task {task} chunk {c + 1}: non-finite learner state in seed(s) "
                     f"{[seeds[i] for i in np.flatnonzero(~ok)]}; restored from before the chunk (nonfinite_rollbacks)")
-            ev = to_host(self.evaluate(self.progs["actor"](carry.agent, slot), task))
-            m = to_host(m)
+            with self.clock.phase("evaluation"):
+                ev = to_host(self.evaluate(self.progs["actor"](carry.agent, slot), task))
+                m = to_host(m)
             dt = time.time() - t0
             steps_task += chunk_steps
             progress.env_steps += chunk_steps
@@ -652,10 +661,16 @@ class _Study:
                 break
             stalled = np.asarray(protocol.stalled_seeds(c + 1, n_chunks, curve["train_success"]))
             if stalled.any():
-                carry, good = self._restart(carry, good, stalled, agents, pos, c, restarts)
+                with self.clock.phase("restarts"):
+                    carry, good = self._restart(carry, good, stalled, agents, pos, c, restarts)
+                    jax.block_until_ready(carry)
         return TaskOutcome(carry=carry, slot=slot, curve=curve, transfer=transfer, nonfinite_updates=nf_updates,
                            nonfinite_resets=nf_resets, rollbacks=rollbacks, restarts=restarts,
                            chunks_budget=n_chunks, ended_early=ended_early)
+
+    def emit(self, event: dict) -> None:
+        with self.clock.phase("events"):  # the caller's on_progress: TensorBoard, the progress bar
+            self._on_progress(event)
 
     def _report_chunk(self, pos, c, n_chunks, dt, curve, ev, m, nf_updates, nf_resets, restarts, progress):
         """The chunk's event and log line (steps/s, success, ETA)."""
@@ -750,7 +765,8 @@ class _Study:
         if self.out is not None:
             ck = self.out / "checkpoints" / f"after_task_{pos}"
             try:
-                save_checkpoint(ck, agents, actors, progress.as_dict())
+                with self.clock.phase("checkpoints"):
+                    save_checkpoint(ck, agents, actors, progress.as_dict())
             except OSError as exc:
                 _remove_partial_checkpoint(ck)
                 raise _write_failed(exc, f"checkpoint {ck}", self.out) from exc
@@ -759,6 +775,18 @@ class _Study:
         self.log(f"[{self.label}] task {task} done: R row {np.round(row, 3).tolist()} "
                  f"({format_time(progress.wall_time_s)})")
 
+    def write_timing(self, progress: StudyProgress) -> None:
+        """Log where this process's wall time went and (writing process) keep it as timing.json: not in
+        results.json, whose numbers a rerun reproduces and whose wall times it does not."""
+        split = {**self.clock.split(), "tasks_done": progress.done_tasks,
+                 "resumed_after": self.resumed_after, "env_steps_per_seed": progress.env_steps}
+        self.log(f"[{self.label}] time: {format_split(split)}")
+        if self.writer:
+            try:
+                _atomic_text(self.out / "timing.json", json.dumps(split, indent=1))
+            except OSError as exc:
+                raise _write_failed(exc, str(self.out / "timing.json"), self.out) from exc
+
     def finish(self, progress: StudyProgress) -> dict:
         """The results dict; with a folder (on the writing process), results.json, curves.csv and the plots."""
         args = (self.record, self.config, self.tasks, self.seeds, progress.as_dict())
@@ -766,11 +794,13 @@ class _Study:
             results = build_results(*args)
         else:
             try:
-                results = write_outputs(self.out, self.record, self.config, self.label, self.tasks, self.seeds,
-                                        progress.as_dict())
+                with self.clock.phase("outputs"):
+                    results = write_outputs(self.out, self.record, self.config, self.label, self.tasks, self.seeds,
+                                            progress.as_dict())
             except OSError as exc:
                 raise _write_failed(exc, f"the outputs (results.json, curves.csv, plots) in {self.out}",
                                     self.out) from exc
+        self.write_timing(progress)
         self.log(f"[{self.label}] done: A {results['metrics']['mean']['accuracy']:.3f} "
                  f"REM {results['metrics']['mean']['remembering']:.3f} in {format_time(results['wall_time_s'])}"
                  + (f"; {self.out}/results.json" if self.writer else ""))
@@ -798,17 +828,24 @@ def run_study(config, tasks, seeds, out=None, *, resume: bool = False, per_task_
     a seed's keys do not depend on it (its float32 rounding does: docs/SCALING.md). In a multi-process run
     every process calls this with the same arguments and process 0 writes the files.
     """
+    import jax
+
     study = _Study(config, tasks, seeds, out, resume=resume, per_task_eval=per_task_eval, record=record,
                    label=label, log=log, on_progress=on_progress, layout=layout)
-    agents, actors, progress = study.start_or_resume(resume)
-    for pos in range(progress.done_tasks, len(study.tasks)):
-        outcome = study.train_task(agents, pos, progress)
-        agents = outcome.carry.agent
-        if study.fresh:
-            actors[pos] = study.progs["actor"](agents, outcome.slot)
-        rows = study.r_row(agents, actors, pos, outcome)
-        study.record_task(progress, pos, outcome, rows, agents, actors)
-        if stop_after_task is not None and pos >= stop_after_task:
-            study.log(f"[{study.label}] stopping after task position {pos} (--stop-after-task)")
-            return {"stopped": True, "progress": progress.as_dict()}
-    return study.finish(progress)
+    with study.clock.listening():
+        with study.clock.phase("setup"):  # the agents' init (its compile) or the checkpoint read
+            agents, actors, progress = study.start_or_resume(resume)
+            jax.block_until_ready(agents)
+        for pos in range(progress.done_tasks, len(study.tasks)):
+            outcome = study.train_task(agents, pos, progress)
+            agents = outcome.carry.agent
+            if study.fresh:
+                actors[pos] = study.progs["actor"](agents, outcome.slot)
+            with study.clock.phase("R rows"):
+                rows = study.r_row(agents, actors, pos, outcome)
+            study.record_task(progress, pos, outcome, rows, agents, actors)
+            if stop_after_task is not None and pos >= stop_after_task:
+                study.log(f"[{study.label}] stopping after task position {pos} (--stop-after-task)")
+                study.write_timing(progress)
+                return {"stopped": True, "progress": progress.as_dict()}
+        return study.finish(progress)

@@ -42,6 +42,13 @@ def test_smoke_results(runs, method):
     for f in ("checkpoints/after_task_0", "checkpoints/after_task_1"):  # orbax checkpoint folders
         assert (out / f / "_CHECKPOINT_METADATA").is_file(), f
     assert len((out / "curves.csv").read_text().strip().splitlines()) == 1 + 2 * 2 * 2
+    timing = json.loads((out / "timing.json").read_text())  # where the wall time went (hnppo_jax/timing.py)
+    phases = timing["phases"]
+    assert {"setup", "task starts", "chunks", "evaluation", "R rows", "checkpoints", "outputs", "other"} <= set(phases)
+    assert sum(p["s"] for p in phases.values()) == pytest.approx(timing["total_s"], abs=0.01)
+    assert all(p["s"] >= 0 and 0 <= p["compile_s"] for n, p in phases.items() if n != "other")
+    assert phases["chunks"]["s"] > 0 and (timing["tasks_done"], timing["resumed_after"]) == (2, None)
+    assert "wall_time" not in json.dumps(timing) and "timing" not in r  # results.json keeps what a rerun repeats
 
 
 def test_seeds_differ_from_one_compile(runs):
