@@ -129,25 +129,35 @@ def _time_calls(fn, repeats: int) -> tuple[float, float]:
     return med, max(first - med, 0.0)
 
 
+def bench_inputs(env, batch: int, steps: int):
+    """The benchmarks' inputs: ``batch`` reset states (env i at task i % 6, world i) and ``steps`` x
+    ``batch`` held random actions in [-1, 1], the same for every backend and piece timed."""
+    import jax
+    import jax.numpy as jnp
+
+    from door_mjx.env import ACTION_DIM
+
+    states = jax.jit(jax.vmap(env.reset, in_axes=(0, 0, 0)))(
+        jax.random.split(jax.random.PRNGKey(0), batch), jnp.arange(batch) % 6, jnp.arange(batch))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, ACTION_DIM), minval=-1, maxval=1)
+    return states, actions
+
+
 def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True) -> dict:
     """Policy steps/s of ``batch`` envs (task i % 6, world i) on the CPU backend and its limits, with the
     same worlds and held random actions: ``cpu_backend`` (the env's step in a jitted, vmapped ``steps``-step
     scan), ``raw`` (`mujoco.rollout` over per-env MjModels, one call for the ``steps`` policy steps) and
     ``raw_per_step_calls`` (:func:`raw_per_step_calls`; None unless ``per_step_calls``)."""
     import jax
-    import jax.numpy as jnp
     import mujoco
     import numpy as np
     from mujoco import rollout
 
     from door_mjx import scene
-    from door_mjx.env import ACTION_DIM
 
     threads = cpu_env._cpu.threads
     sub = cpu_env.config.physics.substeps
-    states = jax.jit(jax.vmap(cpu_env.reset, in_axes=(0, 0, 0)))(
-        jax.random.split(jax.random.PRNGKey(0), batch), jnp.arange(batch) % 6, jnp.arange(batch))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, ACTION_DIM), minval=-1, maxval=1)
+    states, actions = bench_inputs(cpu_env, batch, steps)
 
     @jax.jit
     def run_cpu(s, acts):
@@ -217,13 +227,9 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
     import jax.numpy as jnp
     import numpy as np
 
-    from door_mjx.env import ACTION_DIM
-
     phys = env._cpu
     nq, nv = env.mj_model.nq, env.mj_model.nv
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch), jnp.arange(batch) % 6,
-                                          jnp.arange(batch))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, ACTION_DIM), minval=-1, maxval=1)
+    states, actions = bench_inputs(env, batch, steps)
 
     def per_step_ms(physics_step) -> float:
         saved = phys.step
