@@ -29,13 +29,14 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    chunk of phase 1 (``wall_3_seeds_over_1``).
 3b. **One minibatch step** (issue 13): the agent's step alone, at task 5 for HN-PPO (five earlier tasks
    held; for the output rule the trainer's step inside an open head session), on a synthetic minibatch of
-   the trainer's shape: ``update_step_ms`` (median over ``--repeats`` of 16 steps in one ``lax.scan``, state donated, as the
+   the trainer's shape: ``update_step_ms`` (median over ``--repeats`` (at least 9) of 16 steps in one ``lax.scan``, state donated, as the
    trainer runs them: :func:`_time_scanned_steps`), the bytes its
    passes move (``update_step_bytes``, :func:`step_traffic_bytes`) and the fused minimum
    (``update_step_min_bytes``), ``machine_copy_gbps`` (:func:`machine_copy_gbps`, in the same run), and
    ``update_step_over_floor`` = step time / (bytes / bandwidth); PPO's step on the same minibatch shape
    (``update_step_over_ppo``); for the output rule also the step that writes the head every time
-   (``update_step_ms_head_per_step``, the trainer's path before the session).
+   (``update_step_ms_head_per_step``, the trainer's path before the session). The agent's step and PPO's
+   are timed alternately, so their ratio holds under a shared machine's load.
 4. **Peer** (skipped with ``--no-brax``): brax's ``brax.training.agents.ppo.train`` on
    ``door_mjx.brax_env.BraxDoorEnv(task=0)`` and our plain PPO (``--method ppo`` with the same overrides),
    both for the same ``--brax-steps`` (rounded up to whole chunks, at least four) on the same physics backend,
@@ -412,7 +413,6 @@ def phase_study(config, repeats, log):
 
 def phase_split(config, study_res, repeats, log):
     """Rollout alone, update alone (task 0 and, for HN-PPO, task 5), evaluation from the study."""
-    study = study_res["study"]
     rollout, update = _split_programs(config, study_lib.get_env(config.env))
     carry = study_res["states"]["carry_task0"]
     slot0 = 0
@@ -569,7 +569,6 @@ def _synthetic_minibatch(config, key):
     """A minibatch of the trainer's shape (``batch_size / minibatches`` samples) with finite values: a
     step's cost does not depend on them."""
     import jax
-    import jax.numpy as jnp
 
     from hnppo_jax.ppo import PPOBatch
 
@@ -581,27 +580,35 @@ def _synthetic_minibatch(config, key):
                     advantages=jax.random.normal(ks[4], (n,)), returns=jax.random.normal(ks[5], (n,)))
 
 
-def _time_scanned_steps(step, args, repeats, steps=16):
-    """Median over ``repeats`` of one step's time when ``steps`` of them run in a ``lax.scan`` (as the
-    trainer's epochs x minibatches do), the state donated to the call. Why not back-to-back jitted calls:
-    without donation each call copies every state buffer it passes through (for HN-PPO the whole 29 MB
-    hypernetwork, though a step leaves it untouched), which the trainer's scan never does."""
+def _time_scanned_steps(*calls, repeats, steps=16):
+    """Per ``(step, args)`` in ``calls``: the median over ``repeats`` of one step's time when ``steps`` of
+    them run in a ``lax.scan`` (as the trainer's epochs x minibatches do), the state donated to the call.
+    The calls' repeats alternate (A, B, A, B, ...), so that a ratio between two of them is taken under the
+    same load on a shared machine. Why not back-to-back jitted calls: without donation each call copies
+    every state buffer it passes through (for HN-PPO the whole 29 MB hypernetwork, though a step leaves it
+    untouched), which the trainer's scan never does."""
     import jax
 
-    def run(state, *rest):
-        return jax.lax.scan(lambda c, _: (step(c, *rest)[0], None), state, None, length=steps)[0]
+    def compiled(step, args):
+        def run(state, *rest):
+            return jax.lax.scan(lambda c, _: (step(c, *rest)[0], None), state, None, length=steps)[0]
 
-    scanned = jax.jit(run, donate_argnums=0)
-    state = jax.tree_util.tree_map(lambda x: x.copy(), args[0])  # the caller's state stays valid
-    state = scanned(state, *args[1:])
-    _block(state)  # compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+        scanned = jax.jit(run, donate_argnums=0)
+        state = jax.tree_util.tree_map(lambda x: x.copy(), args[0])  # the caller's state stays valid
         state = scanned(state, *args[1:])
-        _block(state)
-        times.append((time.perf_counter() - t0) / steps)
-    return _median(times)
+        _block(state)  # compile
+        return scanned, state
+
+    runs = [compiled(step, args) for step, args in calls]
+    times = [[] for _ in calls]
+    for _ in range(repeats):
+        for i, ((step, args), (scanned, state)) in enumerate(zip(calls, runs)):
+            t0 = time.perf_counter()
+            state = scanned(state, *args[1:])
+            _block(state)
+            times[i].append((time.perf_counter() - t0) / steps)
+            runs[i] = (scanned, state)
+    return [_median(t) for t in times]
 
 
 def phase_step(config, peer_config, study_res, repeats, log):
@@ -622,7 +629,13 @@ def phase_step(config, peer_config, study_res, repeats, log):
     batch = _synthetic_minibatch(config, jax.random.PRNGKey(0))
     agent = train.make_agent(config)
     working = jax.jit(agent.open)(state)
-    step_s = _time_scanned_steps(agent.update, (working, batch), repeats)
+    ppo_agent = train.make_agent(peer_config)
+    ppo_state = jax.jit(ppo_agent.init)(jax.random.PRNGKey(0))
+    # The agent's step and PPO's alternate, so their ratio is taken under one load; a step is cheap to time,
+    # so it gets at least 9 repeats.
+    step_repeats = max(repeats, 9)
+    step_s, ppo_s = _time_scanned_steps((agent.update, (working, batch)),
+                                        (ppo_agent.update, (ppo_agent.open(ppo_state), batch)), repeats=step_repeats)
     traffic = step_traffic_bytes(agent.update, working, batch)
     gbps = machine_copy_gbps()
     floor_s = traffic["passes"] / (gbps * 1e9)
@@ -632,12 +645,9 @@ def phase_step(config, peer_config, study_res, repeats, log):
            "update_step_floor_ms": floor_s * 1e3, "update_step_over_floor": step_s / floor_s,
            "update_step_over_fused_floor": step_s / fused_floor_s, "update_step_ms_head_per_step": None}
     if config.is_hn and config.hnppo.update_rule == "output":
-        res["update_step_ms_head_per_step"] = 1e3 * _time_scanned_steps(make_update_step(config.hnppo),
-                                                                        (state, batch), repeats)
-    ppo_agent = train.make_agent(peer_config)
-    ppo_state = jax.jit(ppo_agent.init)(jax.random.PRNGKey(0))
-    res["ppo_update_step_ms"] = 1e3 * _time_scanned_steps(ppo_agent.update, (ppo_agent.open(ppo_state), batch),
-                                                          repeats)
+        res["update_step_ms_head_per_step"] = 1e3 * _time_scanned_steps((make_update_step(config.hnppo),
+                                                                         (state, batch)), repeats=step_repeats)[0]
+    res["ppo_update_step_ms"] = 1e3 * ppo_s
     res["update_step_over_ppo"] = res["update_step_ms"] / res["ppo_update_step_ms"]
     log(f"  minibatch step {res['update_step_ms']:.2f} ms; its passes move {traffic['passes'] / 1e6:.2f} MB "
         f"(inputs read and outputs written once: {traffic['total'] / 1e6:.2f} MB); copy bandwidth {gbps:.1f} GB/s; "
