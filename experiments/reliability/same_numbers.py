@@ -19,6 +19,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from hnppo_jax.timing import format_split
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -84,6 +86,12 @@ def main(argv=None) -> int:
         ratio = summary["wall_s"][method]["after_over_before"]
         print(f"{method}: " + ("identical" if not differ else "DIFFERENT in " + ", ".join(differ))
               + (f"; wall time {walls[0]:.1f} s before, {walls[1]:.1f} s after ({ratio:.2f}x)" if ratio else ""))
+        for side in ("before", "after"):  # where each side's time went, where its code writes timing.json
+            timing = studies / f"{side}-{method}" / "timing.json"
+            if timing.is_file():
+                split = json.loads(timing.read_text())
+                summary.setdefault("timing", {}).setdefault(method, {})[side] = split
+                print(f"  {side}: {format_split(split)}")
     print(json.dumps(summary))
     return 1 if any(summary["methods"].values()) else 0
 
