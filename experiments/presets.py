@@ -79,10 +79,20 @@ COMPACT = dataclasses.replace(
         "init, drawn start and a chunked hypernetwork of 22,232 numbers (ratio 0.34 to six tasks' networks); "
         "paper protocol.")
 
+# compact-adaptive: the compact network under the adaptive protocol as far as a chunked network can take it: a
+# task starts at the previous task's embedding (previous-embedding) and the protocol is adaptive-embedding
+# (restart 1 at a drawn embedding, then earlier tasks' embeddings; no critic reset, so pair it with hnppo-fc,
+# whose critic is new at every start and restart). Why: docs/DECISIONS.md, "A compact hypernetwork (chunked)",
+# H4 and H5.
+COMPACT_ADAPTIVE = dataclasses.replace(
+    COMPACT, name="compact-adaptive", hnppo_task_start="previous-embedding", protocol="adaptive-embedding",
+    doc="the compact preset with the previous task's embedding as a task's start and the adaptive-embedding "
+        "protocol (use with --method hnppo-fc: a fresh critic at every start and restart).")
+
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
                eval_every=1, eval_worlds=2, episode_length=16)
 
-PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, SMOKE)}
+PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, SMOKE)}
 
 CPU_COST = CPU.doc

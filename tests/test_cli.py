@@ -289,7 +289,7 @@ def test_named_presets_are_frozen():
         d.pop("doc")
         return {k: v for k, v in d.items() if v is not None}
 
-    assert set(PRESETS) == {"paper", "cpu", "compact", "smoke"}
+    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "smoke"}
     assert fields("paper") == {"name": "paper", "num_envs": 8, "rollout_steps": 4096,
                                "updates_per_task": (366, 366, 366, 366, 732, 732), "epochs": 10,
                                "minibatches": 256, "eval_every": 6, "eval_worlds": 100, "episode_length": 128,
@@ -307,6 +307,8 @@ def test_named_presets_are_frozen():
                "hnppo_task_start": "drawn", "hnppo_chunk_size": 256, "hnppo_hypernet_hidden": (64, 64),
                "protocol": "paper"}
     assert fields("compact") == compact
+    assert fields("compact-adaptive") == {**compact, "name": "compact-adaptive",
+                                          "hnppo_task_start": "previous-embedding", "protocol": "adaptive-embedding"}
     assert fields("smoke") == {"name": "smoke", "num_envs": 4, "rollout_steps": 16, "updates_per_task": (2,) * 6,
                                "epochs": 1, "minibatches": 2, "eval_every": 1, "eval_worlds": 2, "episode_length": 16,
                                "protocol": "paper"}
