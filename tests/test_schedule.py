@@ -316,25 +316,27 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
         TaskProtocol(restart_every=3, restart_check="best")
 
 
-@pytest.mark.parametrize("method, folder", [("hnppo", "hnppo-alternate-0-5-3s"), ("hnppo-fc", "hnppo-fc-window-0-5-3s"),
-                                            ("hnppo", "hnppo-heldout-0-5-3s"), ("ppo-stored", "ppo-stored-heldout-0-5-3s"),
-                                            ("hnppo-fc", "hnppo-fc-heldout-0-5-3s"),
-                                            ("ppo-finetune", "ppo-finetune-heldout-0-5-3s"),
-                                            ("ppo", "ppo-heldout-0-5-3s"),
-                                            ("hnppo-fresh", "hnppo-fresh-heldout-0-5-3s"),
-                                            ("hnppo-fc-beta0", "hnppo-fc-beta0-heldout-0-5-3s")])
-def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder):
+@pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
+                                            ("hnppo", "hnppo-heldout-0-5-3s", "cpu"), ("ppo-stored", "ppo-stored-heldout-0-5-3s", "cpu"),
+                                            ("hnppo-fc", "hnppo-fc-heldout-0-5-3s", "cpu"),
+                                            ("ppo-finetune", "ppo-finetune-heldout-0-5-3s", "cpu"),
+                                            ("ppo", "ppo-heldout-0-5-3s", "cpu"),
+                                            ("hnppo-fresh", "hnppo-fresh-heldout-0-5-3s", "cpu"),
+                                            ("hnppo-fc-beta0", "hnppo-fc-beta0-heldout-0-5-3s", "cpu"),
+                                            ("hnppo-fc", "compact-fc-adaptive-0-5-3s", "compact-adaptive")])
+def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
-    adaptive protocol, replayed on each committed study's training curves, ends every task and restarts
-    every seed after the recorded chunks, each restart begun with the recorded start and network."""
+    adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
+    training curves, ends every task and restarts every seed after the recorded chunks, each restart begun
+    with the recorded start and network."""
     from pathlib import Path
 
     from hnppo_jax import branch
 
     run = Path(__file__).resolve().parent.parent / "docs" / "runs" / folder
     recorded = json.loads((run / "results.json").read_text())
-    config = _config("--method", method)
-    assert config.protocol.name == "adaptive"
+    config = _config("--method", method, "--preset", preset)
+    assert config.protocol.name == ("adaptive" if preset == "cpu" else "adaptive-embedding")
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
