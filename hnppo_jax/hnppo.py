@@ -331,9 +331,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     emb_key, critic_key = jax.random.split(key)
     drawn = jax.random.normal(emb_key, (config.embedding_dim,), jnp.float32)
     if config.task_start == "previous-embedding":
-        last = jnp.maximum(task_id - 1, 0)
-        src = last if source is None else jnp.clip(jnp.asarray(source, jnp.int32), 0, last)
-        drawn = jnp.where(task_id > 0, state.embeddings[src], drawn)
+        drawn = jnp.where(task_id > 0, state.embeddings[_source_slot(task_id, source)], drawn)
     row = jnp.where(state.embedding_initialized[task_id], state.embeddings[task_id], drawn)
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
@@ -361,6 +359,12 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         critic_opt_state=None if critic is None else opts.critic.init(critic))
 
 
+def _source_slot(task_id: jax.Array, source: jax.Array | int | None) -> jax.Array:
+    """The earlier slot a start begins at: ``source`` clipped into ``[0, task_id - 1]`` (None: the previous)."""
+    last = jnp.maximum(task_id - 1, 0)
+    return last if source is None else jnp.clip(jnp.asarray(source, jnp.int32), 0, last)
+
+
 def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array, task_id: jax.Array,
                        config: HNPPOConfig, key: jax.Array | None = None,
                        reset_output: jax.Array | bool = False, source: jax.Array | int | None = None) -> Params:
@@ -377,8 +381,7 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
     # beta = 0 (the ablation) holds no earlier task, here as in the output rule's step.
     earlier = (slots < task_id) & (config.beta > 0)
     current = slots == task_id
-    last = jnp.maximum(task_id - 1, 0)
-    previous = targets[last if source is None else jnp.clip(jnp.asarray(source, jnp.int32), 0, last)]
+    previous = targets[_source_slot(task_id, source)]
     reset_critic = config.critic_start == "reset"
     shrink = config.task_start == "previous-shrink-perturb"
     if reset_critic or shrink or not (isinstance(reset_output, bool) and not reset_output):
