@@ -21,7 +21,9 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    advantage normalization and ``epochs x minibatches`` agent updates on one batch; its pieces before the
    steps timed on their own: ``learn_batch_s``, ``learn_shuffle_s``, and ``learn_steps_s`` the rest), the
    env alone and raw MuJoCo C at the same batch (``cpu_backend_over_raw``, ``rollout_over_cpu_backend``,
-   from ``experiments.bench.env.cpu_limits``), and the evaluation of
+   from ``experiments.bench.env.cpu_limits``), one whole update as one program (``update_program_s``: the
+   rollout and the learn joined as the chunk's scan body joins them, so that the chunk's overhead over its
+   pieces splits into ``update_program_over_pieces`` and ``chunk_over_update_program``), and the evaluation of
    phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
    (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
    ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
@@ -270,6 +272,18 @@ def _split_programs(config, env):
     return jax.jit(jax.vmap(rollout, in_axes=(0, None, None))), jax.jit(jax.vmap(train.make_learn(config)))
 
 
+def _update_program(config, env):
+    """One whole update (``hnppo_jax.train.make_update``: the rollout and the learn in one program, as the
+    chunk's scan body runs them), jitted and vmapped over seeds as the chunk is: with the two pieces apart
+    and the chunk, it says whether the chunk's overhead over its pieces comes from joining them in one
+    program or from the scan over updates."""
+    import jax
+
+    from hnppo_jax import train
+
+    return jax.jit(jax.vmap(train.make_update(config, env), in_axes=(0, None, None)))
+
+
 def _learn_pieces(config, traj, critic, key, repeats):
     """Seconds of the update's two pieces before its minibatch steps, each its own jitted program vmapped
     over seeds as the update is: ``train.rollout_batch`` (GAE and the flat batch) and the ``epochs``
@@ -414,8 +428,10 @@ def phase_study(config, repeats, log):
 def phase_split(config, study_res, repeats, log):
     """Rollout alone, update alone (task 0 and, for HN-PPO, task 5), evaluation from the study."""
     rollout, update = _split_programs(config, study_lib.get_env(config.env))
+    whole = _update_program(config, study_lib.get_env(config.env))
     carry = study_res["states"]["carry_task0"]
     slot0 = 0
+    _block(whole(carry, slot0, 0))  # compile + warm-up (from the task-0 carry; the rollout below moves on)
     carry, traj, critic = _block(rollout(carry, slot0, 0))  # compile + warm-up
     agent0 = carry.agent
     hn_regularized = config.is_hn and config.method != "hnppo-fresh"
@@ -430,8 +446,9 @@ def phase_split(config, study_res, repeats, log):
     if config.is_hn and config.hnppo.update_rule == "output":
         legacy = _learn_head_per_step(config)
         _block(legacy(legacy_agent, traj, critic, carry.key))
-    roll_t, up0_t, up5_t, legacy_t = [], [], [], []
+    roll_t, up0_t, up5_t, legacy_t, whole_t = [], [], [], [], []
     for r in range(repeats):
+        whole_t.append(_timed(whole, carry, slot0, 0)[1])  # its output is dropped: the pieces go on from carry
         (carry, traj, critic), dt = _timed(rollout, carry, slot0, 0)
         roll_t.append(dt)
         # Task 0 and task 5 alternate which goes first (the same program; only the agent state differs).
@@ -471,6 +488,10 @@ def phase_split(config, study_res, repeats, log):
     up_ref = res["update_s_task5"] if up5_t else update_s
     res["head_per_step_over_session"] = res["update_s_head_per_step"] / up_ref if legacy_t else None
     res["overhead_s_per_update"] = res["chunk_s_per_update"] - rollout_s - update_s
+    # the overhead in two: joining rollout and learn in one program, and the scan over eval_every updates
+    res["update_program_s"] = _median(whole_t)
+    res["update_program_over_pieces"] = res["update_program_s"] / (rollout_s + update_s)
+    res["chunk_over_update_program"] = res["chunk_s_per_update"] / res["update_program_s"]
     if limits["raw"]:
         log(f"  the limit at this batch: the env alone (CPU backend, random actions) {limits['cpu_backend']:.0f} "
             f"policy steps/s, raw MuJoCo C {limits['raw']:.0f}; the trainer's rollout "
@@ -478,6 +499,9 @@ def phase_split(config, study_res, repeats, log):
     log(f"  per update: rollout {rollout_s:.3f} s ({res['rollout_frac']:.0%}), update {update_s:.3f} s "
         f"({res['update_frac']:.0%}), evaluation {eval_s_per_update:.3f} s ({res['eval_frac']:.0%}); the chunk "
         f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s)")
+    log(f"  one update as one program (rollout and learn joined, no scan over updates) {res['update_program_s']:.3f} s: "
+        f"{res['update_program_over_pieces']:.2f}x its pieces apart; the chunk per update "
+        f"{res['chunk_over_update_program']:.2f}x it")
     log(f"  the update's pieces: the batch with GAE {batch_s:.3f} s, the {config.epochs} epochs' shuffles "
         f"{shuffle_s:.3f} s, the {config.epochs * config.minibatches} minibatch steps {res['learn_steps_s']:.3f} s")
     if legacy_t:
@@ -845,6 +869,9 @@ def run(args, config, peer_config, log=print) -> dict:
         "rollout_frac": _r(split["rollout_frac"]), "update_frac": _r(split["update_frac"]),
         "eval_frac": _r(split["eval_frac"]), "chunk_s_per_update": _r(split["chunk_s_per_update"]),
         "overhead_s_per_update": _r(split["overhead_s_per_update"]),
+        "update_program_s": _r(split["update_program_s"]),
+        "update_program_over_pieces": _r(split["update_program_over_pieces"]),
+        "chunk_over_update_program": _r(split["chunk_over_update_program"]),
         "compiles_for_six_tasks": study["compiles_for_six_tasks"],
         "compiles_by_program": study["compiles_by_program"], "jit_cache_sizes": study["jit_cache_sizes"],
         "backend_compiles_six_tasks": study["backend_compiles_six_tasks"],
