@@ -23,7 +23,9 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    env alone and raw MuJoCo C at the same batch (``cpu_backend_over_raw``, ``rollout_over_cpu_backend``,
    from ``experiments.bench.env.cpu_limits``), one whole update as one program (``update_program_s``: the
    rollout and the learn joined as the chunk's scan body joins them, so that the chunk's overhead over its
-   pieces splits into ``update_program_over_pieces`` and ``chunk_over_update_program``), and the evaluation of
+   pieces splits into ``update_program_over_pieces`` and ``chunk_over_update_program``; the chunk, the whole
+   update and the pieces are timed in one loop, so that their ratios hold under a shared machine's load), and
+   the evaluation of
    phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
    (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
    ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
@@ -446,9 +448,14 @@ def phase_split(config, study_res, repeats, log):
     if config.is_hn and config.hnppo.update_rule == "output":
         legacy = _learn_head_per_step(config)
         _block(legacy(legacy_agent, traj, critic, carry.key))
-    roll_t, up0_t, up5_t, legacy_t, whole_t = [], [], [], [], []
+    chunk = study_res["study"].chunk  # compiled in phase 1
+    roll_t, up0_t, up5_t, legacy_t, whole_t, chunk_t = [], [], [], [], [], []
     for r in range(repeats):
-        whole_t.append(_timed(whole, carry, slot0, 0)[1])  # its output is dropped: the pieces go on from carry
+        # The chunk and the whole update are timed in the same loop as the pieces (their outputs dropped: the
+        # pieces go on from carry), so that the overhead compares figures taken under one load: on a shared
+        # VM, a chunk timed minutes away from the pieces once showed 22% that was not there.
+        chunk_t.append(_timed(chunk, carry, slot0, 0)[1] / config.eval_every)
+        whole_t.append(_timed(whole, carry, slot0, 0)[1])
         (carry, traj, critic), dt = _timed(rollout, carry, slot0, 0)
         roll_t.append(dt)
         # Task 0 and task 5 alternate which goes first (the same program; only the agent state differs).
@@ -474,7 +481,7 @@ def phase_split(config, study_res, repeats, log):
         "rollout_s": rollout_s, "update_s": update_s, "eval_s_per_update": eval_s_per_update,
         "iteration_s": total,
         "rollout_frac": rollout_s / total, "update_frac": update_s / total, "eval_frac": eval_s_per_update / total,
-        "chunk_s_per_update": study_res["chunk_s"] / config.eval_every,
+        "chunk_s_per_update": _median(chunk_t),
         "update_s_task0": update_s,
         # the update's pieces (task 0): the flat batch with GAE, the epochs' shuffles, and the rest (the steps)
         "learn_batch_s": batch_s, "learn_shuffle_s": shuffle_s,
