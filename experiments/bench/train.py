@@ -25,8 +25,7 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    rollout and the learn joined as the chunk's scan body joins them, so that the chunk's overhead over its
    pieces splits into ``update_program_over_pieces`` and ``chunk_over_update_program``; the chunk, the whole
    update and the pieces are timed in one loop, so that their ratios hold under a shared machine's load), and
-   the evaluation of
-   phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
+   the evaluation of phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
    (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
    ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
 3. **Seeds**: run_cl's chunk program (seeds vmapped inside) on ``--seeds`` stacked seeds against the 1-seed
