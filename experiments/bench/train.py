@@ -29,7 +29,7 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
    ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
 3. **Seeds**: run_cl's chunk program (seeds vmapped inside) on ``--seeds`` stacked seeds against the 1-seed
-   chunk of phase 1 (``wall_3_seeds_over_1``).
+   chunk, the two timed alternately (``wall_3_seeds_over_1``).
 3b. **One minibatch step** (issue 13): the agent's step alone, at task 5 for HN-PPO (five earlier tasks
    held; for the output rule the trainer's step inside an open head session), on a synthetic minibatch of
    the trainer's shape: ``update_step_ms`` (median over ``--repeats`` (at least 9) of 16 steps in one ``lax.scan``, state donated, as the
@@ -536,18 +536,21 @@ def phase_seeds(config, study_res, n_seeds, repeats, log):
     clog.start()
     study.chunk.lower(carry, slot, 0).compile()
     compile_s = sum(d for _, d, _ in clog.events)
-    times = []
+    # The 1-seed chunk (its program compiled in phase 1; the first seed's carry, output dropped) alternates
+    # with the n-seed one, so that their ratio is taken under one load.
+    times, times_1 = [], []
     for _ in range(repeats):
+        times_1.append(_timed(study.chunk, carries[0], slot, 0)[1])
         t0 = time.perf_counter()
         carry, m = study.chunk(carry, slot, 0)
         _block((carry, m))
         times.append(time.perf_counter() - t0)
     events = clog.stop()
-    chunk_n = _median(times)
-    ratio = chunk_n / study_res["chunk_s"]
-    log(f"  chunk: {n_seeds} seeds {chunk_n:.2f} s vs 1 seed {study_res['chunk_s']:.2f} s: {ratio:.2f}x "
+    chunk_n, chunk_1 = _median(times), _median(times_1)
+    ratio = chunk_n / chunk_1
+    log(f"  chunk: {n_seeds} seeds {chunk_n:.2f} s vs 1 seed {chunk_1:.2f} s: {ratio:.2f}x "
         f"(compile for {n_seeds} seeds {compile_s:.1f} s)")
-    return {"seeds_vmapped": n_seeds, "chunk_s_1_seed": study_res["chunk_s"], "chunk_s_n_seeds": chunk_n,
+    return {"seeds_vmapped": n_seeds, "chunk_s_1_seed": chunk_1, "chunk_s_n_seeds": chunk_n,
             "wall_n_seeds_over_1": ratio, "wall_3_seeds_over_1": ratio if n_seeds == 3 else None,
             "compile_n_seeds_s": compile_s,
             "compiles_n_seeds": sum(1 for e, _, f in events if e == BACKEND_COMPILE and f == "jit(train_chunk)")}
