@@ -39,6 +39,7 @@ from pathlib import Path
 
 from experiments.presets import PRESETS
 from hnppo_jax.hnppo import CRITIC_STARTS, TASK_STARTS
+from hnppo_jax.hypernet import HNET_INITS
 from hnppo_jax.protocol import PROTOCOLS
 
 METHOD_CHOICES = ("ppo", "ppo-finetune", "ppo-stored", "hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
@@ -183,8 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--noise-correlation", type=float, default=None,
                    help="exploration noise: lag-1 correlation rho in [0, 1) of each env's AR(1) noise within an "
                         "episode (0: independent per step, the reference; TrainConfig.noise_correlation)")
-    g.add_argument("--hnet-init", choices=("torch", "bias", "hyperfan"), default=None,
-                   help="HN-PPO's hypernetwork init: torch (the reference), bias (head emits PPO's init), hyperfan")
+    g.add_argument("--hnet-init", choices=HNET_INITS, default=None,
+                   help="HN-PPO's hypernetwork init: torch (the reference), bias (head emits PPO's init), hyperfan, "
+                        "ppo-solve (chunked: the head solved so the first task starts at PPO's init)")
     g.add_argument("--update-rule", choices=("paper", "output"), default=None,
                    help="HN-PPO's step: paper (Adam on every hypernetwork weight + lookahead regularizer) or "
                         "output (PPO's Adam on the generated network, solved into the head with earlier "

@@ -29,8 +29,9 @@ from flax import struct
 
 from hnppo_jax.guards import tree_select
 from hnppo_jax.head_step import augmented_features, head_coefficients, solve_head_step
-from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, generate_params, hypernet_init, last_hidden,
-                                critic_mask, output_layer_mask, ppo_init_flat, record_targets)
+from hnppo_jax.hypernet import (CHUNKED_INITS, HNET_INITS, HypernetSpec, check_ppo_solve, critic_mask,
+                                generate_params, hypernet_init, last_hidden, output_layer_mask, ppo_init_flat,
+                                record_targets, solve_chunked_head)
 from hnppo_jax.networks import NetworkSpec, Params, init_critic, unflatten_target
 from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
 from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
@@ -184,8 +185,11 @@ class HNPPOConfig:
         if spec.chunked and self.update_rule == "output":
             raise ValueError("HNPPOConfig: the output rule solves for one feature vector per task; a chunked "
                              "hypernetwork has one per chunk: use update_rule='paper'")
-        if spec.chunked and self.hnet_init != "torch":
-            raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch', not {self.hnet_init!r}")
+        if spec.chunked and self.hnet_init not in CHUNKED_INITS:
+            raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch' or 'ppo-solve', not "
+                             f"{self.hnet_init!r}")
+        if self.hnet_init == "ppo-solve":
+            check_ppo_solve(spec)
         if spec.chunked and self.task_start not in EMBEDDING_STARTS:
             raise ValueError(f"HNPPOConfig: a chunked hypernetwork starts a task at an embedding ({EMBEDDING_STARTS}; "
                              f"the other starts solve the output layer for one task), not {self.task_start!r}")
@@ -336,6 +340,13 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
     theta = state.theta
+    if config.hnet_init == "ppo-solve":
+        # The first task's first start (a restart of it too: its state is the one before the task) generates
+        # PPO's initial networks; later tasks start where the protocol says, theta untouched.
+        first = (task_id == 0) & ~state.embedding_initialized[0]
+        solved = solve_chunked_head(theta, row, ppo_init_flat(jax.random.fold_in(critic_key, 2), spec), spec,
+                                    config.head_ridge)
+        theta = jax.tree_util.tree_map(lambda new, old: jnp.where(first, new, old), solved, theta)
     if config.task_start not in EMBEDDING_STARTS:
         if gated:
             transfer = jnp.where(task_id > 0, jnp.asarray(transfer, jnp.float32), -1.0)
@@ -354,7 +365,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         target_mask=mask,
         task_id=task_id,
         critic=critic,
-        theta_opt_state=_theta_opt_init(opts, state.theta, config),
+        theta_opt_state=_theta_opt_init(opts, theta, config),
         embedding_opt_state=opts.embedding.init(row),
         critic_opt_state=None if critic is None else opts.critic.init(critic))
 

@@ -16,6 +16,12 @@ Initializations (``HNET_INITS``, :func:`hypernet_init`'s ``init``):
   each head column drawn N(0, s^2 / (d * E[h^2])) so that a generated weight of a target layer has PPO's
   init variance s^2 = gain^2 / max(fan_in, fan_out) (d: the last hidden width, E[h^2]: its second moment over N(0, 1)
   embeddings, measured at init); columns that generate target biases and the log-std start at 0, as PPO's.
+- ``ppo-solve`` (a chunked hypernetwork only): ``torch`` at init, then at the first task's start the shared
+  head takes its smallest change that makes the first embedding generate PPO's initial networks exactly
+  (:func:`solve_chunked_head`; one least-squares solve over the chunks' features, exact while the chunks
+  number at most the last hidden width + 1). A chunked head is shared by every chunk, so ``bias`` cannot
+  write one tensor's init into it; the solve reaches the same start for one embedding. Why:
+  docs/DECISIONS.md, "A compact hypernetwork (chunked)", H7.
 
 Embeddings are not part of ``theta``: they live in a fixed-size array ``[max_tasks, embedding_dim]`` so that
 one compiled program serves every task index (the task id is traced data).
@@ -31,10 +37,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hnppo_jax.head_step import solve_head_step
 from hnppo_jax.networks import (NetworkSpec, Params, flatten_target, init_actor, init_critic, target_shapes,
                                 target_size, unflatten_target)
 
-HNET_INITS = ("torch", "bias", "hyperfan")
+HNET_INITS = ("torch", "bias", "hyperfan", "ppo-solve")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +84,9 @@ class HypernetSpec:
     def n_outputs(self) -> int:
         """Generated numbers per task: 5,580 (actor + log-std) or 10,829 (actor and critic) for 15/6/64-64."""
         return target_size(self.target, self.generated_critic)
+
+
+CHUNKED_INITS = ("torch", "ppo-solve")
 
 
 def _torch_uniform(fan_in: int):
@@ -150,13 +160,15 @@ def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Pa
     """Hypernetwork weights ``theta`` (embeddings excluded); ``init`` is one of :data:`HNET_INITS`."""
     if init not in HNET_INITS:
         raise ValueError(f"unknown hypernetwork init {init!r}; expected one of {HNET_INITS}")
-    if spec.chunked and init != "torch":
-        raise ValueError(f"a chunked hypernetwork takes the torch init, not {init!r}: its output layer is shared "
-                         "by every chunk, so no column can be set to one target tensor's init")
+    if spec.chunked and init not in CHUNKED_INITS:
+        raise ValueError(f"a chunked hypernetwork takes the torch or ppo-solve init, not {init!r}: its output layer "
+                         "is shared by every chunk, so no column can be set to one target tensor's init")
+    if init == "ppo-solve":
+        check_ppo_solve(spec)
     torch_key, target_key = jax.random.split(key)
     dummy = jnp.zeros((spec.embedding_dim,), jnp.float32)
-    theta = _module(spec).init(torch_key if init != "torch" else key, dummy)["params"]
-    if init == "torch":
+    theta = _module(spec).init(torch_key if init not in CHUNKED_INITS else key, dummy)["params"]
+    if init in CHUNKED_INITS:  # ppo-solve's solve happens at the first task's start (hnppo.start_task)
         return theta
     theta = jax.tree_util.tree_map(lambda x: x, dict(theta))  # a plain, mutable copy of the top level
     kernel_shape = theta["head"]["kernel"].shape
@@ -174,6 +186,46 @@ def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Pa
     theta["head"] = {"kernel": jax.random.normal(kernel_key, kernel_shape, jnp.float32) * scale[None, :],
                      "bias": jnp.zeros((kernel_shape[1],), jnp.float32)}
     return theta
+
+
+def check_ppo_solve(spec: HypernetSpec) -> None:
+    """Raise unless ``spec`` can take the ``ppo-solve`` init: a chunked hypernetwork whose chunks number at most
+    its last hidden width + 1, so that one head change fits every chunk exactly."""
+    if not spec.chunked:
+        raise ValueError("hnet_init='ppo-solve' is for a chunked hypernetwork; a dense one reaches PPO's init "
+                         "with 'bias'")
+    if spec.n_chunks > spec.hidden[-1] + 1:
+        raise ValueError(f"hnet_init='ppo-solve' fits {spec.n_chunks} chunks through a head of "
+                         f"{spec.hidden[-1] + 1} features (last hidden width + bias): it needs at most that many "
+                         "chunks (a larger chunk_size or a wider last hidden layer)")
+
+
+def chunk_features(theta: Params, embedding: jax.Array) -> jax.Array:
+    """``[n_chunks, hidden[-1]]``: the last hidden activation of a chunked hypernetwork for each chunk of one
+    embedding (the features its shared head reads)."""
+    chunks = theta["chunk_embeddings"]
+    x = jnp.concatenate([jnp.broadcast_to(embedding, (chunks.shape[0], embedding.shape[-1])), chunks], axis=-1)
+    i = 0
+    while f"hidden_{i}" in theta:
+        layer = theta[f"hidden_{i}"]
+        x = nn.relu(x @ layer["kernel"] + layer["bias"])
+        i += 1
+    return x
+
+
+def solve_chunked_head(theta: Params, embedding: jax.Array, target: jax.Array, spec: HypernetSpec,
+                       ridge: float = 1e-6) -> Params:
+    """``theta`` with the smallest change of its shared head such that ``embedding`` generates ``target``
+    (``[n_outputs]``); the padded tail of the last chunk is left where it is. Exact up to ``ridge`` (the
+    relative Tikhonov term of :func:`head_step.solve_head_step`) when :func:`check_ppo_solve` passes."""
+    features = chunk_features(theta, embedding)
+    head = theta["head"]
+    outputs = features @ head["kernel"] + head["bias"]  # [n_chunks, chunk_size]
+    pad = spec.n_chunks * spec.chunk_size - spec.n_outputs
+    wanted = jnp.concatenate([target, outputs.reshape(-1)[spec.n_outputs:]]) if pad else target
+    desired = wanted.reshape(outputs.shape) - outputs
+    d_kernel, d_bias, _ = solve_head_step(features, jnp.ones((spec.n_chunks,), bool), desired, ridge)
+    return {**theta, "head": {"kernel": head["kernel"] + d_kernel, "bias": head["bias"] + d_bias}}
 
 
 def ppo_init_flat(key: jax.Array, spec: HypernetSpec) -> jax.Array:

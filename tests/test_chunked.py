@@ -76,7 +76,7 @@ def test_a_chunked_config_refuses_what_it_cannot_do(kwargs, message):
 
     with pytest.raises(ValueError, match=message):
         HNPPOConfig(**{"hypernet_hidden": (64, 64), "chunk_size": 256, **kwargs})
-    with pytest.raises(ValueError, match="takes the torch init"):
+    with pytest.raises(ValueError, match="takes the torch or ppo-solve init"):
         hypernet_init(jax.random.PRNGKey(0), COMPACT, "hyperfan")
 
 
@@ -163,3 +163,40 @@ def test_the_cli_takes_the_compact_network_under_adaptive_embedding(capsys):
     with pytest.raises(SystemExit):  # adaptive's output reset and critic reset solve the output layer
         run_cl.build_config(parser.parse_args([*argv[:-1], "adaptive"]), parser)
     assert "needs a task start that writes" in capsys.readouterr().err
+
+
+def test_ppo_solve_starts_the_first_task_at_ppo_init_and_leaves_later_starts_alone():
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, start_task, task_params
+    from hnppo_jax.hypernet import ppo_init_flat
+    from hnppo_jax.networks import flatten_target
+
+    c = HNPPOConfig(generated_critic=False, hypernet_hidden=(64, 64), chunk_size=256, hnet_init="ppo-solve",
+                    task_start="previous-embedding")
+    spec = c.hypernet_spec
+    init = hnppo_init(jax.random.PRNGKey(0), c)
+    first = start_task(init, 0, jax.random.PRNGKey(1), c)
+    actor, _ = task_params(first, 0, c)
+    flat = flatten_target({"actor": actor}, c.network, False)
+    # the draw start_task made is PPO's own initial actor, generated to within the solve's ridge
+    wanted = ppo_init_flat(jax.random.fold_in(jax.random.split(jax.random.PRNGKey(1))[1], 2), spec)
+    np.testing.assert_allclose(flat, wanted, atol=2e-4)
+    untouched = hypernet_apply(init.theta, first.embeddings[0], spec)
+    assert float(jnp.max(jnp.abs(untouched - wanted))) > 0.1  # the torch init alone is far from it
+    # a restart of task 0 (from the state before the task) solves again, for its own draw
+    again = start_task(init, 0, jax.random.PRNGKey(5), c)
+    assert not np.allclose(again.theta["head"]["kernel"], first.theta["head"]["kernel"])
+    # a later task's start leaves theta as it is
+    later = start_task(first, 1, jax.random.PRNGKey(2), c)
+    for a, b in zip(jax.tree_util.tree_leaves(later.theta), jax.tree_util.tree_leaves(first.theta)):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"hypernet_hidden": (64, 64)}, "for a chunked hypernetwork"),
+    ({"hypernet_hidden": (64, 16), "chunk_size": 256}, "fits 43 chunks through a head of 17 features"),
+])
+def test_ppo_solve_refuses_a_network_it_cannot_solve(kwargs, message):
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    with pytest.raises(ValueError, match=message):
+        HNPPOConfig(hnet_init="ppo-solve", task_start="previous-embedding", **kwargs)
