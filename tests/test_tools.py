@@ -250,3 +250,22 @@ def test_same_numbers_names_the_keys_that_differ_and_refuses_an_unknown_commit(c
     with pytest.raises(SystemExit) as exc:
         same_numbers.main(["--before", "no-such-revision-xyz"])
     assert exc.value.code == 2 and "not a commit" in capsys.readouterr().err
+
+
+def test_step_size_probe_measures_every_actor_layer_and_refuses_bad_input(runs, tmp_path, capsys):
+    import jax.numpy as jnp
+
+    from experiments.probes import step_size
+    from smoke_studies import SMOKE
+
+    # the relative change: ||a - b|| / ||b|| per seed, averaged; a zero layer is divided by 1
+    before = {"w": jnp.ones((2, 4)), "b": jnp.zeros((2, 3))}
+    after = {"w": jnp.stack([jnp.ones(4) * 2, jnp.ones(4)]), "b": jnp.ones((2, 3))}
+    np.testing.assert_allclose(list(step_size.layer_changes(before, after).values()), [np.sqrt(3), 0.5], rtol=1e-6)
+    rows = step_size.main(["--chunks", "2", "--out", str(tmp_path / "p.json"), "--", "--method", "ppo", *SMOKE])
+    assert [r["chunk"] for r in rows] == [1, 2] and json.loads((tmp_path / "p.json").read_text())["chunks"] == rows
+    assert all(np.isfinite(r["approx_kl"]) for r in rows)
+    assert rows[0]["relative_change"]["mean/weight"] > 0 and len(rows[0]["train_success"]) == 2
+    with pytest.raises(SystemExit):
+        step_size.main(["--chunks", "0", "--", "--method", "ppo", *SMOKE])
+    assert "--chunks must be >= 1" in capsys.readouterr().err
