@@ -37,3 +37,25 @@ def test_cpu_limits_measure_the_backend_and_raw_mujoco_on_the_same_batch():
     assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls", "raw_per_step_calls_default_chunk"))
     off = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, per_step_calls=False)
     assert off["raw_per_step_calls"] is None and off["raw_per_step_calls_default_chunk"] is None
+
+
+def test_rollout_step_profile_times_every_piece_with_and_without_the_physics(capsys):
+    import pytest
+
+    from experiments.bench import rollout_step
+
+    out = rollout_step.main(["--batch", "3", "--steps", "2", "--repeats", "1", "--threads", "1"])
+    ms = out["ms_per_step"]
+    assert set(ms) == {*rollout_step.PIECES, *(f"jax_{k}" for k in rollout_step.PIECES)}
+    assert all(math.isfinite(v) and v > 0 for v in ms.values())
+    assert out["rollout_over_env_step"] == round(ms["rollout"] / ms["env_step"], 3)
+    assert json_last_line(capsys.readouterr().out) == out
+    with pytest.raises(SystemExit):
+        rollout_step.main(["--steps", "0"])
+    assert "--steps must be >= 1" in capsys.readouterr().err
+
+
+def json_last_line(text):
+    import json
+
+    return json.loads(text.strip().splitlines()[-1])

@@ -78,7 +78,8 @@ POSITIVE = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_en
             "update_frac", "eval_frac", "chunk_s_per_update", "update_s_task0", "chunk_s_1_seed",
             "chunk_s_n_seeds", "wall_3_seeds_over_1", "wall_n_seeds_over_1", "compile_n_seeds_s",
             "six_task_wall_s", "cpu_backend_policy_steps_per_s", "raw_mujoco_policy_steps_per_s",
-            "cpu_backend_over_raw", "rollout_over_cpu_backend", "learn_batch_s", "learn_shuffle_s",
+            "cpu_backend_over_raw", "rollout_over_cpu_backend",
+            "cpu_backend_in_loop_policy_steps_per_s", "learn_batch_s", "learn_shuffle_s",
             "update_step_ms", "update_step_bytes", "machine_copy_gbps", "update_step_floor_ms",
             "update_step_over_floor", "update_step_min_bytes", "update_step_over_fused_floor", "ppo_update_step_ms",
             "update_step_over_ppo", "update_program_s", "update_program_over_pieces", "chunk_over_update_program")
@@ -105,8 +106,9 @@ def test_tiny_end_to_end(capsys):
     assert out["backend"] == "mujoco" and out["platform"] == "cpu"
     assert out["train_over_env"] == pytest.approx(out["train_policy_steps_per_s"] / out["env_policy_steps_per_s"],
                                                   rel=1e-2)
+    # the rollout over the env alone timed beside it in one loop (not cpu_limits' figure, timed after)
     assert out["rollout_over_cpu_backend"] == pytest.approx(
-        out["env_policy_steps_per_s"] / out["cpu_backend_policy_steps_per_s"], rel=1e-2)
+        out["env_policy_steps_per_s"] / out["cpu_backend_in_loop_policy_steps_per_s"], rel=1e-2)
     assert out["rollout_frac"] + out["update_frac"] + out["eval_frac"] == pytest.approx(1.0, abs=1e-3)
     # the overhead's split: one update as one program against its pieces, and the chunk against it
     assert out["update_program_over_pieces"] == pytest.approx(

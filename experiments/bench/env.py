@@ -143,6 +143,16 @@ def bench_inputs(env, batch: int, steps: int):
     return states, actions
 
 
+def backend_program(env, batch: int, steps: int):
+    """``(run, states, actions)``: the env's step alone in a jitted, vmapped ``steps``-step scan over
+    :func:`bench_inputs` (``run(states, actions)``), the program ``cpu_backend`` times."""
+    import jax
+
+    states, actions = bench_inputs(env, batch, steps)
+    run = jax.jit(lambda s, acts: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, acts)[0])
+    return run, states, actions
+
+
 def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True) -> dict:
     """Policy steps/s of ``batch`` envs (task i % 6, world i) on the CPU backend and its limits, with the
     same worlds and held random actions: ``cpu_backend`` (the env's step in a jitted, vmapped ``steps``-step
@@ -157,12 +167,7 @@ def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bo
 
     threads = cpu_env._cpu.threads
     sub = cpu_env.config.physics.substeps
-    states, actions = bench_inputs(cpu_env, batch, steps)
-
-    @jax.jit
-    def run_cpu(s, acts):
-        return jax.lax.scan(lambda s, a: (jax.vmap(cpu_env.step)(s, a), None), s, acts)[0]
-
+    run_cpu, states, actions = backend_program(cpu_env, batch, steps)
     cb_t, cb_compile = _time_calls(lambda: jax.block_until_ready(run_cpu(states, actions)), repeats)
 
     worlds = jax.tree.map(np.asarray, states.world)

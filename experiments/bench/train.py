@@ -20,8 +20,9 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    is also ``env_policy_steps_per_s``), the update (``train.make_learn``: the bootstrap values, GAE,
    advantage normalization and ``epochs x minibatches`` agent updates on one batch; its pieces before the
    steps timed on their own: ``learn_batch_s``, ``learn_shuffle_s``, and ``learn_steps_s`` the rest), the
-   env alone and raw MuJoCo C at the same batch (``cpu_backend_over_raw``, ``rollout_over_cpu_backend``,
-   from ``experiments.bench.env.cpu_limits``), one whole update as one program (``update_program_s``: the
+   env alone and raw MuJoCo C at the same batch (``cpu_backend_over_raw``, from
+   ``experiments.bench.env.cpu_limits``), the env alone again timed in the loop beside the rollout
+   (``cpu_backend_in_loop_policy_steps_per_s``; ``rollout_over_cpu_backend`` is the rollout over it), one whole update as one program (``update_program_s``: the
    rollout and the learn joined as the chunk's scan body joins them, so that the chunk's overhead over its
    pieces splits into ``update_program_over_pieces`` and ``chunk_over_update_program``; the chunk, the whole
    update and the pieces are timed in one loop, so that their ratios hold under a shared machine's load), and
@@ -448,7 +449,15 @@ def phase_split(config, study_res, repeats, log):
         legacy = _learn_head_per_step(config)
         _block(legacy(legacy_agent, traj, critic, carry.key))
     chunk = study_res["study"].chunk  # compiled in phase 1
-    roll_t, up0_t, up5_t, legacy_t, whole_t, chunk_t = [], [], [], [], [], []
+    backend = None
+    if config.env.resolved_backend() == "mujoco":
+        from experiments.bench import env as bench_env
+
+        # The env alone, timed in the loop with the rollout: rollout_over_cpu_backend is then one load's ratio
+        # (timed minutes apart, as cpu_limits' figure is, it read 0.57 where one loop gives 0.88).
+        backend = bench_env.backend_program(study_lib.get_env(config.env), config.num_envs, config.rollout_steps)
+        _block(backend[0](*backend[1:]))
+    roll_t, up0_t, up5_t, legacy_t, whole_t, chunk_t, backend_t = [], [], [], [], [], [], []
     for r in range(repeats):
         # The chunk and the whole update are timed in the same loop as the pieces (their outputs dropped: the
         # pieces go on from carry), so that the overhead compares figures taken under one load: on a shared
@@ -457,6 +466,8 @@ def phase_split(config, study_res, repeats, log):
         whole_t.append(_timed(whole, carry, slot0, 0)[1])
         (carry, traj, critic), dt = _timed(rollout, carry, slot0, 0)
         roll_t.append(dt)
+        if backend is not None:
+            backend_t.append(_timed(*backend)[1])
         # Task 0 and task 5 alternate which goes first (the same program; only the agent state differs).
         order = ((agent0, up0_t), (agent5, up5_t)) if r % 2 == 0 else ((agent5, up5_t), (agent0, up0_t))
         for agent_state, times in order:
@@ -477,6 +488,8 @@ def phase_split(config, study_res, repeats, log):
     res = {
         "env_policy_steps_per_s": config.batch_size / rollout_s,
         "cpu_backend_policy_steps_per_s": limits["cpu_backend"], "raw_mujoco_policy_steps_per_s": limits["raw"],
+        # the env alone timed beside the rollout (cpu_limits' own cpu_backend figure is timed after the loop)
+        "cpu_backend_in_loop_policy_steps_per_s": config.batch_size / _median(backend_t) if backend_t else None,
         "rollout_s": rollout_s, "update_s": update_s, "eval_s_per_update": eval_s_per_update,
         "iteration_s": total,
         "rollout_frac": rollout_s / total, "update_frac": update_s / total, "eval_frac": eval_s_per_update / total,
@@ -501,7 +514,8 @@ def phase_split(config, study_res, repeats, log):
     if limits["raw"]:
         log(f"  the limit at this batch: the env alone (CPU backend, random actions) {limits['cpu_backend']:.0f} "
             f"policy steps/s, raw MuJoCo C {limits['raw']:.0f}; the trainer's rollout "
-            f"{res['env_policy_steps_per_s'] / limits['cpu_backend']:.2f}x the env alone")
+            f"{res['env_policy_steps_per_s'] / res['cpu_backend_in_loop_policy_steps_per_s']:.2f}x the env alone "
+            f"timed beside it ({res['cpu_backend_in_loop_policy_steps_per_s']:.0f})")
     log(f"  per update: rollout {rollout_s:.3f} s ({res['rollout_frac']:.0%}), update {update_s:.3f} s "
         f"({res['update_frac']:.0%}), evaluation {eval_s_per_update:.3f} s ({res['eval_frac']:.0%}); the chunk "
         f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s)")
@@ -868,8 +882,10 @@ def run(args, config, peer_config, log=print) -> dict:
         "raw_mujoco_policy_steps_per_s": _r(split["raw_mujoco_policy_steps_per_s"], 1),
         "cpu_backend_over_raw": _r(split["cpu_backend_policy_steps_per_s"] / split["raw_mujoco_policy_steps_per_s"])
         if split["raw_mujoco_policy_steps_per_s"] else None,
-        "rollout_over_cpu_backend": _r(split["env_policy_steps_per_s"] / split["cpu_backend_policy_steps_per_s"])
-        if split["cpu_backend_policy_steps_per_s"] else None,
+        "cpu_backend_in_loop_policy_steps_per_s": _r(split["cpu_backend_in_loop_policy_steps_per_s"], 1),
+        # the trainer's rollout over the env alone, both timed in one loop
+        "rollout_over_cpu_backend": _r(split["env_policy_steps_per_s"] / split["cpu_backend_in_loop_policy_steps_per_s"])
+        if split["cpu_backend_in_loop_policy_steps_per_s"] else None,
         "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
         "rollout_s": _r(split["rollout_s"]), "update_s": _r(split["update_s"]),
         "learn_batch_s": _r(split["learn_batch_s"]), "learn_shuffle_s": _r(split["learn_shuffle_s"]),

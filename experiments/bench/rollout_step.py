@@ -1,0 +1,114 @@
+"""Where the trainer's rollout step spends what the env's step does not (the CPU backend).
+
+    python -m experiments.bench.rollout_step [--batch 128] [--steps 128] [--repeats 5] [--threads 2]
+
+Three jitted ``--steps``-step scans over ``--batch`` envs (env i at task i % 6, world i, bench.env's inputs):
+
+- ``env_step``: ``vmap(env.step)`` with held random actions (bench.env's ``cpu_backend``);
+- ``auto_reset``: ``vmap(env.auto_reset_step)`` with the same actions: the step plus the trainer's reset of
+  ended episodes, whose fresh state (a new world, its observation) is computed for every env at every step;
+- ``rollout``: ``train.make_rollout`` with a fresh PPO actor and critic: the above plus the policy, its
+  sample and log-prob, the value, the reward normalizer and the stored transitions.
+
+Each runs with the real physics and with bench.env's pure-JAX stand-in physics (``jax_*``: the JAX side
+alone), all six timed alternately, one call each per round, medians over ``--repeats`` rounds, so every
+ratio is taken under one load. Prints milliseconds per policy step of the whole batch and, last, a JSON
+line with ``auto_reset_over_env_step`` and ``rollout_over_env_step`` (inverse throughputs: > 1 is slower).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+PIECES = ("env_step", "auto_reset", "rollout")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=128, help="envs (the cpu preset trains 128)")
+    p.add_argument("--steps", type=int, default=128, help="policy steps per timed call (the cpu preset's rollout)")
+    p.add_argument("--repeats", type=int, default=5, help="rounds; each times every program once")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 2)
+    args = p.parse_args(argv)
+    for name in ("batch", "steps", "repeats", "threads"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    out = measure(args.batch, args.steps, args.repeats, args.threads)
+    for key in PIECES:
+        print(f"{key:>10}: {out['ms_per_step'][key]:.3f} ms per step "
+              f"(JAX side alone {out['ms_per_step']['jax_' + key]:.3f} ms)")
+    print(json.dumps(out), flush=True)
+    return out
+
+
+def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from door_mjx.env import DoorEnv, EnvConfig
+    from experiments.bench.env import bench_inputs
+    from hnppo_jax import train
+    from hnppo_jax.networks import NetworkSpec, init_actor, init_critic
+
+    env = DoorEnv(EnvConfig(backend="mujoco", threads=threads))
+    states, actions = bench_inputs(env, batch, steps)
+    config = train.TrainConfig(method="ppo", env=env.config, num_envs=batch, rollout_steps=steps,
+                               updates_per_task=(1,) * 6, eval_every=1, minibatches=1)
+    k_actor, k_critic, k_carry = jax.random.split(jax.random.PRNGKey(2), 3)
+    actor, critic = init_actor(k_actor, NetworkSpec()), init_critic(k_critic, NetworkSpec())
+    carry = train.TaskCarry(agent=None, env_state=states, reward_norm=train.reward_normalizer_init(batch),
+                            key=k_carry, noise=train.noise_init(config))
+    task = jnp.zeros((), jnp.int32)
+
+    def programs():
+        rollout = train.make_rollout(config, env)
+        return {
+            "env_step": (jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, a)[0]),
+                         (states, actions)),
+            "auto_reset": (jax.jit(lambda s, a: jax.lax.scan(
+                lambda s, a: (jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(s, a, task)[0], None), s, a)[0]),
+                (states, actions)),
+            "rollout": (jax.jit(lambda c: rollout(c, actor, critic, task)), (carry,)),
+        }
+
+    def compiled(progs):
+        # Compile (and warm) now: the physics is read when a program is traced.
+        for fn, inputs in progs.values():
+            jax.block_until_ready(fn(*inputs))
+        return progs
+
+    real = compiled(programs())
+    phys = env._cpu
+    nq = env.mj_model.nq
+
+    def stand_in(world, qpos, qvel, ctrl):  # bench.env.profile_cpu_step's pure-JAX physics
+        q = qpos + 1e-3 * jnp.pad(ctrl, (0, nq - ctrl.shape[0]))
+        return q, q, 0.99 * qvel, jnp.zeros((), bool)
+
+    saved = phys.step
+    phys.step = stand_in
+    try:
+        jax_side = compiled(programs())
+    finally:
+        phys.step = saved
+    timed = {**real, **{f"jax_{k}": v for k, v in jax_side.items()}}
+    times = {k: [] for k in timed}
+    for _ in range(repeats):
+        for name, (fn, inputs) in timed.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*inputs))
+            times[name].append(time.perf_counter() - t0)
+    ms = {k: statistics.median(v) / steps * 1e3 for k, v in times.items()}
+    return {"batch": batch, "steps": steps, "repeats": repeats, "threads": threads,
+            "ms_per_step": {k: round(v, 4) for k, v in ms.items()},
+            "auto_reset_over_env_step": round(ms["auto_reset"] / ms["env_step"], 3),
+            "rollout_over_env_step": round(ms["rollout"] / ms["env_step"], 3),
+            "jax_rollout_over_jax_env_step": round(ms["jax_rollout"] / ms["jax_env_step"], 3)}
+
+
+if __name__ == "__main__":
+    main()
