@@ -86,7 +86,8 @@ class HypernetSpec:
         return target_size(self.target, self.generated_critic)
 
 
-CHUNKED_INITS = ("torch", "ppo-solve")
+CHUNKED_INITS = ("torch", "ppo-solve")  # the inits a chunked hypernetwork takes
+DENSE_INITS = ("torch", "bias", "hyperfan")  # the inits a dense one takes
 
 
 def _torch_uniform(fan_in: int):

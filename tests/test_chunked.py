@@ -200,3 +200,13 @@ def test_ppo_solve_refuses_a_network_it_cannot_solve(kwargs, message):
 
     with pytest.raises(ValueError, match=message):
         HNPPOConfig(hnet_init="ppo-solve", task_start="previous-embedding", **kwargs)
+
+
+def test_the_cli_refuses_ppo_solve_for_a_dense_hypernetwork_before_writing(tmp_path, capsys):
+    from experiments import run_cl
+
+    out = tmp_path / "x"
+    with pytest.raises(SystemExit):
+        run_cl.main(["--method", "hnppo", "--preset", "cpu", "--hnet-init", "ppo-solve", "--tasks", "0", "--out",
+                     str(out)])
+    assert "'ppo-solve' is for a chunked hypernetwork" in capsys.readouterr().err and not out.exists()

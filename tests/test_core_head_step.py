@@ -9,7 +9,7 @@ import pytest
 
 from hnppo_jax.head_step import solve_head_step, spd_solve
 from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task, task_params
-from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, generate_params, hypernet_apply, hypernet_init,
+from hnppo_jax.hypernet import (DENSE_INITS, HypernetSpec, generate_params, hypernet_apply, hypernet_init,
                                 last_hidden, ppo_init_flat)
 from hnppo_jax.networks import NetworkSpec, flatten_target, init_actor, init_critic
 from hnppo_jax.ppo import PPOBatch, make_ppo_loss
@@ -29,7 +29,7 @@ def _batch(key):
 # ------------------------------------------------------------------------------------------------ inits
 
 
-@pytest.mark.parametrize("init", HNET_INITS)
+@pytest.mark.parametrize("init", DENSE_INITS)
 def test_head_is_a_linear_function_of_the_last_hidden_features(init):
     spec = HypernetSpec(target=TINY, hidden=(16, 16))
     theta = hypernet_init(jax.random.PRNGKey(0), spec, init)
