@@ -206,6 +206,11 @@ def chunk_features(theta: Params, embedding: jax.Array) -> jax.Array:
     embedding (the features its shared head reads)."""
     chunks = theta["chunk_embeddings"]
     x = jnp.concatenate([jnp.broadcast_to(embedding, (chunks.shape[0], embedding.shape[-1])), chunks], axis=-1)
+    return _hidden_layers(theta, x)
+
+
+def _hidden_layers(theta: Params, x: jax.Array) -> jax.Array:
+    """``x`` through theta's ReLU layers ``hidden_0, hidden_1, ...`` (the head excluded)."""
     i = 0
     while f"hidden_{i}" in theta:
         layer = theta[f"hidden_{i}"]
@@ -275,13 +280,7 @@ def last_hidden(theta: Params, embedding: jax.Array) -> jax.Array:
     """
     if "chunk_embeddings" in theta:
         raise ValueError("last_hidden: a chunked hypernetwork has no per-task features (one per chunk)")
-    x = embedding
-    i = 0
-    while f"hidden_{i}" in theta:
-        layer = theta[f"hidden_{i}"]
-        x = nn.relu(x @ layer["kernel"] + layer["bias"])
-        i += 1
-    return x
+    return _hidden_layers(theta, embedding)
 
 
 def hypernet_apply(theta: Params, embedding: jax.Array, spec: HypernetSpec) -> jax.Array:
