@@ -78,7 +78,7 @@ def optimizer_summary(r: dict) -> str:
         extra = "".join(f", {name} {h[key]}" for key, name in (("head_lr", "head lr"), ("critic_lr", "critic lr"))
                         if h.get(key) is not None and (key != "critic_lr" or r["method"] == "hnppo-fc"))
         rule = h.get("update_rule", "paper")
-        init = h.get("hnet_init", "torch")
+        init = h.get("hnet_init", "torch") + (" (base vector)" if h.get("base_vector") else "")
         where = "on the generated network, head solved" if rule == "output" else "on theta"
         return (f"{rule} rule, {init} init: {h.get('adam_flavor', '?')} Adam lr {h.get('lr')} {where}{extra}, "
                 f"clip {h.get('max_grad_norm')}, beta {h.get('beta')}, ent {h.get('loss', {}).get('ent_coef')}, "

@@ -214,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "layer for all, the reference; chunked takes the paper rule, the torch init and the drawn "
                         "start; hnppo_jax/hypernet.py)")
     g.add_argument("--chunk-embedding-dim", type=int, default=None, help="HN-PPO, chunked: the chunk embeddings' size")
+    g.add_argument("--base-vector", action="store_true", default=None,
+                   help="HN-PPO, chunked: a trainable base vector, one number per generated number, added to the "
+                        "chunks' output (with --hnet-init bias: the base is PPO's init; docs/DECISIONS.md, H9)")
     g.add_argument("--hypernet-hidden", type=_widths, default=None,
                    help="HN-PPO: the hypernetwork's hidden widths, e.g. 640,640 (the reference) or 64,64")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
@@ -334,7 +337,7 @@ def build_config(args, parser):
             mean_bound_coef=pick(args.mean_bound_coef, hn_default.loss.mean_bound_coef))
         hn_only = {"--beta": beta, "--embedding-dim": args.embedding_dim, "--adam-flavor": args.adam_flavor,
                    "--chunk-size": args.chunk_size, "--chunk-embedding-dim": args.chunk_embedding_dim,
-                   "--hypernet-hidden": args.hypernet_hidden,
+                   "--base-vector": args.base_vector, "--hypernet-hidden": args.hypernet_hidden,
                    "--critic-lr": args.critic_lr, "--head-lr": args.head_lr, "--hnet-init": args.hnet_init,
                    "--update-rule": args.update_rule, "--head-bias-lr": args.head_bias_lr,
                    "--hidden-lr": args.hidden_lr, "--embedding-lr": args.embedding_lr,
@@ -360,6 +363,7 @@ def build_config(args, parser):
             embedding_dim=pick(args.embedding_dim, hn_default.embedding_dim), loss=hn_loss,
             chunk_size=pick(args.chunk_size, hn_default.chunk_size),
             chunk_embedding_dim=pick(args.chunk_embedding_dim, hn_default.chunk_embedding_dim),
+            base_vector=pick(args.base_vector, hn_default.base_vector),
             **({} if args.hypernet_hidden is None else {"hypernet_hidden": args.hypernet_hidden}))
         if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
             parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")

@@ -46,6 +46,7 @@ def kept_after_training(config: dict, n_tasks: int) -> dict:
         if chunk:  # a chunked hypernetwork: chunk embeddings and one body emitting a chunk
             d_c, n_chunks = int(hn.get("chunk_embedding_dim", 8)), -(-n_out // chunk)
             theta = n_chunks * d_c + mlp_numbers([emb + d_c, *hidden, chunk])
+            theta += n_out if hn.get("base_vector") else 0  # one base number per generated number
         else:
             theta = mlp_numbers([emb, *hidden, n_out])
         if method == "hnppo-fresh":  # scored with the current agent: one hypernetwork, one task exact

@@ -109,6 +109,7 @@ class HNPPOConfig:
     hypernet_hidden: tuple[int, ...] = (640, 640)
     chunk_size: int = 0  # > 0: a chunked hypernetwork (hypernet.ChunkedHyperNetwork; paper rule, torch init)
     chunk_embedding_dim: int = 8
+    base_vector: bool = False  # a chunked hypernetwork's base vector (hypernet.HypernetSpec.base_vector)
     max_tasks: int = 6
     lr: float = 0.005
     embedding_lr: float | None = None
@@ -185,9 +186,9 @@ class HNPPOConfig:
         if spec.chunked and self.update_rule == "output":
             raise ValueError("HNPPOConfig: the output rule solves for one feature vector per task; a chunked "
                              "hypernetwork has one per chunk: use update_rule='paper'")
-        if spec.chunked and self.hnet_init not in CHUNKED_INITS:
-            raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch' or 'ppo-solve', not "
-                             f"{self.hnet_init!r}")
+        if spec.chunked and self.hnet_init not in CHUNKED_INITS and not (self.hnet_init == "bias" and spec.base_vector):
+            raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch' or 'ppo-solve' ('bias' "
+                             f"with base_vector), not {self.hnet_init!r}")
         if self.hnet_init == "ppo-solve":
             check_ppo_solve(spec)
         if spec.chunked and self.task_start not in EMBEDDING_STARTS:
@@ -202,7 +203,8 @@ class HNPPOConfig:
     def hypernet_spec(self) -> HypernetSpec:
         return HypernetSpec(target=self.network, generated_critic=self.generated_critic,
                             embedding_dim=self.embedding_dim, hidden=self.hypernet_hidden,
-                            chunk_size=self.chunk_size, chunk_embedding_dim=self.chunk_embedding_dim)
+                            chunk_size=self.chunk_size, chunk_embedding_dim=self.chunk_embedding_dim,
+                            base_vector=self.base_vector)
 
 
 @struct.dataclass

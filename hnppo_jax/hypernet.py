@@ -11,7 +11,9 @@ Initializations (``HNET_INITS``, :func:`hypernet_init`'s ``init``):
   layer's fan-in, and the policy's mean layer is far from PPO's near-zero start (docs/REFERENCE.md, section 7).
 - ``bias`` (Beck et al., CoRL 2022, "Bias-HyperInit"): hidden layers as ``torch``, head kernel 0 and head bias
   = the flat PPO init of the target networks (``networks.init_actor`` / ``init_critic``: orthogonal, mean
-  layer gain 0.01), so every embedding starts at exactly PPO's own initial actor and critic.
+  layer gain 0.01), so every embedding starts at exactly PPO's own initial actor and critic. A chunked
+  hypernetwork takes it only with a base vector (``HypernetSpec.base_vector``): head kernel and bias 0, the
+  base vector PPO's init.
 - ``hyperfan`` (Chang, Flokas, Lipson, ICLR 2020, hyperfan-in): hidden layers as ``torch``, head bias 0, and
   each head column drawn N(0, s^2 / (d * E[h^2])) so that a generated weight of a target layer has PPO's
   init variance s^2 = gain^2 / max(fan_in, fan_out) (d: the last hidden width, E[h^2]: its second moment over N(0, 1)
@@ -56,6 +58,9 @@ class HypernetSpec:
     # beside the task embedding, and one small body that emits chunk_size numbers of the target at a time.
     chunk_size: int = 0
     chunk_embedding_dim: int = 8
+    # A chunked hypernetwork only: a trainable base vector of n_outputs added to what the chunks emit, one
+    # number per generated number (docs/DECISIONS.md, "A compact hypernetwork (chunked)", H9).
+    base_vector: bool = False
 
     def __post_init__(self):
         if not isinstance(self.target, NetworkSpec):
@@ -66,6 +71,11 @@ class HypernetSpec:
         if any((not isinstance(h, int)) or h < 1 for h in hidden):
             raise ValueError(f"HypernetSpec.hidden must be a tuple of positive ints, got {self.hidden!r}")
         object.__setattr__(self, "hidden", hidden)
+        if not isinstance(self.base_vector, bool):
+            raise ValueError(f"HypernetSpec.base_vector must be a bool, got {self.base_vector!r}")
+        if self.base_vector and not self.chunk_size:
+            raise ValueError("HypernetSpec.base_vector is for a chunked hypernetwork (chunk_size > 0); a dense "
+                             "one has a bias per generated number already (its head's)")
         for name in ("chunk_size", "chunk_embedding_dim"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "chunk_size" else 1):
@@ -137,6 +147,7 @@ class ChunkedHyperNetwork(nn.Module):
     chunk_size: int
     n_chunks: int
     chunk_embedding_dim: int
+    base_vector: bool = False
 
     @nn.compact
     def __call__(self, embedding):
@@ -147,13 +158,17 @@ class ChunkedHyperNetwork(nn.Module):
         for i, width in enumerate(self.hidden):
             x = nn.relu(TorchDense(width, name=f"hidden_{i}")(x))
         out = TorchDense(self.chunk_size, name="head")(x)  # [..., n_chunks, chunk_size]
-        return out.reshape(lead + (self.n_chunks * self.chunk_size,))[..., :self.n_outputs]
+        out = out.reshape(lead + (self.n_chunks * self.chunk_size,))[..., :self.n_outputs]
+        if self.base_vector:
+            out = out + self.param("base", nn.initializers.zeros, (self.n_outputs,))
+        return out
 
 
 def _module(spec: HypernetSpec) -> nn.Module:
     if spec.chunked:
         return ChunkedHyperNetwork(n_outputs=spec.n_outputs, hidden=spec.hidden, chunk_size=spec.chunk_size,
-                                   n_chunks=spec.n_chunks, chunk_embedding_dim=spec.chunk_embedding_dim)
+                                   n_chunks=spec.n_chunks, chunk_embedding_dim=spec.chunk_embedding_dim,
+                                   base_vector=spec.base_vector)
     return HyperNetwork(n_outputs=spec.n_outputs, hidden=spec.hidden)
 
 
@@ -161,9 +176,10 @@ def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Pa
     """Hypernetwork weights ``theta`` (embeddings excluded); ``init`` is one of :data:`HNET_INITS`."""
     if init not in HNET_INITS:
         raise ValueError(f"unknown hypernetwork init {init!r}; expected one of {HNET_INITS}")
-    if spec.chunked and init not in CHUNKED_INITS:
-        raise ValueError(f"a chunked hypernetwork takes the torch or ppo-solve init, not {init!r}: its output layer "
-                         "is shared by every chunk, so no column can be set to one target tensor's init")
+    if spec.chunked and init not in CHUNKED_INITS and not (init == "bias" and spec.base_vector):
+        raise ValueError(f"a chunked hypernetwork takes the torch or ppo-solve init (bias with a base vector), not "
+                         f"{init!r}: its output layer is shared by every chunk, so no column can be set to one "
+                         "target tensor's init")
     if init == "ppo-solve":
         check_ppo_solve(spec)
     torch_key, target_key = jax.random.split(key)
@@ -173,6 +189,11 @@ def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Pa
         return theta
     theta = jax.tree_util.tree_map(lambda x: x, dict(theta))  # a plain, mutable copy of the top level
     kernel_shape = theta["head"]["kernel"].shape
+    if init == "bias" and spec.chunked:  # the chunks emit 0 and the base vector is PPO's init
+        theta["head"] = {"kernel": jnp.zeros(kernel_shape, jnp.float32),
+                         "bias": jnp.zeros((kernel_shape[1],), jnp.float32)}
+        theta["base"] = ppo_init_flat(target_key, spec)
+        return theta
     if init == "bias":
         theta["head"] = {"kernel": jnp.zeros(kernel_shape, jnp.float32),
                          "bias": ppo_init_flat(target_key, spec)}

@@ -210,3 +210,31 @@ def test_the_cli_refuses_ppo_solve_for_a_dense_hypernetwork_before_writing(tmp_p
         run_cl.main(["--method", "hnppo", "--preset", "cpu", "--hnet-init", "ppo-solve", "--tasks", "0", "--out",
                      str(out)])
     assert "'ppo-solve' is for a chunked hypernetwork" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_base_vector_gives_a_chunked_network_the_bias_init_for_every_embedding():
+    from hnppo_jax.footprint import kept_after_training
+    from hnppo_jax.hypernet import ppo_init_flat
+
+    spec = HypernetSpec(generated_critic=False, hidden=(64, 64), chunk_size=256, base_vector=True)
+    theta = hypernet_init(jax.random.PRNGKey(0), spec, "bias")
+    n = count_params(theta)
+    assert theta["base"].shape == (5_580,)
+    assert n == 22 * 8 + (16 * 64 + 64) + (64 * 64 + 64) + (64 * 256 + 256) + 5_580 and n < 6 * 5_580
+    ppo = ppo_init_flat(jax.random.split(jax.random.PRNGKey(0))[1], spec)
+    for k in (1, 2):  # the bias init's start, whatever the embedding
+        np.testing.assert_array_equal(hypernet_apply(theta, jax.random.normal(jax.random.PRNGKey(k), (8,)), spec), ppo)
+    kept = kept_after_training({"method": "hnppo-fc", "hnppo": {"hypernet_hidden": [64, 64], "chunk_size": 256,
+                                                                 "base_vector": True}}, 6)
+    assert kept["numbers"] == n + 6 * 8 and kept["numbers"] < 6 * 5_580
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"base_vector": True}, "base_vector is for a chunked hypernetwork"),
+    ({"chunk_size": 256, "hnet_init": "bias"}, "'bias' with base_vector"),
+])
+def test_a_base_vector_and_its_init_refuse_what_they_cannot_do(kwargs, message):
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    with pytest.raises(ValueError, match=message):
+        HNPPOConfig(hypernet_hidden=(64, 64), task_start="previous-embedding", **kwargs)
