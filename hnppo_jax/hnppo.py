@@ -29,7 +29,7 @@ from flax import struct
 
 from hnppo_jax.guards import tree_select
 from hnppo_jax.head_step import augmented_features, head_coefficients, solve_head_step
-from hnppo_jax.hypernet import (CHUNKED_INITS, HNET_INITS, HypernetSpec, check_ppo_solve, critic_mask,
+from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, check_ppo_solve, chunked_inits, critic_mask,
                                 generate_params, hypernet_init, last_hidden, output_layer_mask, ppo_init_flat,
                                 record_targets, solve_chunked_head)
 from hnppo_jax.networks import NetworkSpec, Params, init_critic, unflatten_target
@@ -186,7 +186,7 @@ class HNPPOConfig:
         if spec.chunked and self.update_rule == "output":
             raise ValueError("HNPPOConfig: the output rule solves for one feature vector per task; a chunked "
                              "hypernetwork has one per chunk: use update_rule='paper'")
-        if spec.chunked and self.hnet_init not in CHUNKED_INITS and not (self.hnet_init == "bias" and spec.base_vector):
+        if spec.chunked and self.hnet_init not in chunked_inits(spec):
             raise ValueError(f"HNPPOConfig: a chunked hypernetwork takes hnet_init='torch' or 'ppo-solve' ('bias' "
                              f"with base_vector), not {self.hnet_init!r}")
         if self.hnet_init == "ppo-solve":

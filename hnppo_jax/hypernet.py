@@ -96,8 +96,14 @@ class HypernetSpec:
         return target_size(self.target, self.generated_critic)
 
 
-CHUNKED_INITS = ("torch", "ppo-solve")  # the inits a chunked hypernetwork takes
+CHUNKED_INITS = ("torch", "ppo-solve")  # the inits a chunked hypernetwork takes ('bias' too with a base vector)
 DENSE_INITS = ("torch", "bias", "hyperfan")  # the inits a dense one takes
+
+
+def chunked_inits(spec: HypernetSpec) -> tuple[str, ...]:
+    """The inits a chunked ``spec`` takes: :data:`CHUNKED_INITS`, and ``bias`` when it has a base vector (its
+    base then holds PPO's init, which the shared head cannot)."""
+    return CHUNKED_INITS + (("bias",) if spec.base_vector else ())
 
 
 def _torch_uniform(fan_in: int):
@@ -176,7 +182,7 @@ def hypernet_init(key: jax.Array, spec: HypernetSpec, init: str = "torch") -> Pa
     """Hypernetwork weights ``theta`` (embeddings excluded); ``init`` is one of :data:`HNET_INITS`."""
     if init not in HNET_INITS:
         raise ValueError(f"unknown hypernetwork init {init!r}; expected one of {HNET_INITS}")
-    if spec.chunked and init not in CHUNKED_INITS and not (init == "bias" and spec.base_vector):
+    if spec.chunked and init not in chunked_inits(spec):
         raise ValueError(f"a chunked hypernetwork takes the torch or ppo-solve init (bias with a base vector), not "
                          f"{init!r}: its output layer is shared by every chunk, so no column can be set to one "
                          "target tensor's init")

@@ -143,14 +143,33 @@ def bench_inputs(env, batch: int, steps: int):
     return states, actions
 
 
-def backend_program(env, batch: int, steps: int):
-    """``(run, states, actions)``: the env's step alone in a jitted, vmapped ``steps``-step scan over
-    :func:`bench_inputs` (``run(states, actions)``), the program ``cpu_backend`` times."""
+def step_scan(env):
+    """``run(states, actions)``: the env's step alone, vmapped over the batch, in a jitted scan over the actions'
+    leading axis. A new program per call: the physics is read when it is traced."""
     import jax
 
+    return jax.jit(lambda s, acts: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, acts)[0])
+
+
+def stand_in_physics(env):
+    """A cheap pure-JAX function with the CPU backend's ``step(world, qpos, qvel, ctrl)`` signature and shapes:
+    patched in for ``env._cpu.step``, a program times its JAX side alone."""
+    import jax.numpy as jnp
+
+    nq = env.mj_model.nq
+
+    def step(world, qpos, qvel, ctrl):
+        q = qpos + 1e-3 * jnp.pad(ctrl, (0, nq - ctrl.shape[0]))
+        return q, q, 0.99 * qvel, jnp.zeros((), bool)
+
+    return step
+
+
+def backend_program(env, batch: int, steps: int):
+    """``(run, states, actions)``: :func:`step_scan` over :func:`bench_inputs`, the program ``cpu_backend``
+    times."""
     states, actions = bench_inputs(env, batch, steps)
-    run = jax.jit(lambda s, acts: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, acts)[0])
-    return run, states, actions
+    return step_scan(env), states, actions
 
 
 def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True) -> dict:
@@ -229,7 +248,6 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
     module docstring). Each piece is a median over ``repeats`` timed calls of a jitted ``steps``-step scan;
     the host pieces are timed inside the real step's calls by wrapping the physics object's methods."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     phys = env._cpu
@@ -240,7 +258,7 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
         saved = phys.step
         phys.step = physics_step
         try:
-            run = jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, a)[0])
+            run = step_scan(env)
             jax.block_until_ready(run(states, actions))
             times = []
             for _ in range(repeats):
@@ -250,10 +268,6 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
         finally:
             phys.step = saved
         return statistics.median(times) / steps * 1e3
-
-    def stand_in(world, qpos, qvel, ctrl):  # the physics as a cheap pure-JAX function of the same shapes
-        q = qpos + 1e-3 * jnp.pad(ctrl, (0, nq - ctrl.shape[0]))
-        return q, q, 0.99 * qvel, jnp.zeros((), bool)
 
     def no_op_host(packed):
         lead = packed.shape[:-1]
@@ -266,7 +280,7 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
         callback_ms = per_step_ms(phys.step)
     finally:
         phys._host_step = real_host
-    jax_ms = per_step_ms(stand_in)
+    jax_ms = per_step_ms(stand_in_physics(env))
 
     spent = {"host": [], "sync": [], "rollout": []}
 

@@ -50,7 +50,7 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     import jax.numpy as jnp
 
     from door_mjx.env import DoorEnv, EnvConfig
-    from experiments.bench.env import bench_inputs
+    from experiments.bench.env import bench_inputs, stand_in_physics, step_scan
     from hnppo_jax import train
     from hnppo_jax.networks import NetworkSpec, init_actor, init_critic
 
@@ -67,8 +67,7 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     def programs():
         rollout = train.make_rollout(config, env)
         return {
-            "env_step": (jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, a)[0]),
-                         (states, actions)),
+            "env_step": (step_scan(env), (states, actions)),
             "auto_reset": (jax.jit(lambda s, a: jax.lax.scan(
                 lambda s, a: (jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(s, a, task)[0], None), s, a)[0]),
                 (states, actions)),
@@ -83,14 +82,8 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
 
     real = compiled(programs())
     phys = env._cpu
-    nq = env.mj_model.nq
-
-    def stand_in(world, qpos, qvel, ctrl):  # bench.env.profile_cpu_step's pure-JAX physics
-        q = qpos + 1e-3 * jnp.pad(ctrl, (0, nq - ctrl.shape[0]))
-        return q, q, 0.99 * qvel, jnp.zeros((), bool)
-
     saved = phys.step
-    phys.step = stand_in
+    phys.step = stand_in_physics(env)
     try:
         jax_side = compiled(programs())
     finally:

@@ -449,12 +449,14 @@ def phase_split(config, study_res, repeats, log):
         legacy = _learn_head_per_step(config)
         _block(legacy(legacy_agent, traj, critic, carry.key))
     chunk = study_res["study"].chunk  # compiled in phase 1
-    backend = None
-    if config.env.resolved_backend() == "mujoco":
-        from experiments.bench import env as bench_env
+    from experiments.bench import env as bench_env
 
-        # The env alone, timed in the loop with the rollout: rollout_over_cpu_backend is then one load's ratio
-        # (timed minutes apart, as cpu_limits' figure is, it read 0.57 where one loop gives 0.88).
+    on_cpu = config.env.resolved_backend() == "mujoco"
+    backend = None
+    if on_cpu:
+        # The env alone, timed in the loop with the rollout, so that rollout_over_cpu_backend is one load's
+        # ratio (cpu_limits' figure is timed after the loop; docs/BENCHMARKS.md, "The trainer's rollout
+        # against the env, in one loop").
         backend = bench_env.backend_program(study_lib.get_env(config.env), config.num_envs, config.rollout_steps)
         _block(backend[0](*backend[1:]))
     roll_t, up0_t, up5_t, legacy_t, whole_t, chunk_t, backend_t = [], [], [], [], [], [], []
@@ -479,9 +481,7 @@ def phase_split(config, study_res, repeats, log):
     batch_s, shuffle_s = _learn_pieces(config, traj, critic, carry.key, repeats)
     eval_s_per_update = study_res["eval_s"] / config.eval_every
     limits = {"cpu_backend": None, "raw": None}
-    if config.env.resolved_backend() == "mujoco":
-        from experiments.bench import env as bench_env
-
+    if on_cpu:
         limits = bench_env.cpu_limits(study_lib.get_env(config.env), config.num_envs, config.rollout_steps,
                                       repeats, per_step_calls=False)
     total = rollout_s + update_s + eval_s_per_update
