@@ -7,9 +7,9 @@ pays only for active contacts. The env's `step` calls `BatchedMujocoPhysics.step
 rollout.
 
 Each env slot of the flattened batch has its own MjModel, a copy of the scene's model with that env's
-world written in (`scene.apply_world_mujoco`, the same fields and values as the MJX models). A world is
+world written in (`scene.apply_worlds_mujoco`, the same fields and values as the MJX models). A world is
 rewritten only when the world parameters of that slot changed since the last call (a reset), so a step
-writes almost nothing on the host. With the seeds sharded over several local devices each device calls
+writes almost nothing on the host; the slots that changed in one call are rewritten as one batch. With the seeds sharded over several local devices each device calls
 in with its own envs: a slot then keeps one copy per device (`_sync_worlds`).
 
 Cost: the callback's inputs cross as one packed float32 array (JAX pays per callback argument), and the
@@ -78,13 +78,15 @@ class BatchedMujocoPhysics:
         qvel_idx = np.array([int(np.flatnonzero(s == 2000 + i)[0]) for i in range(self.base.nv)])
         return _as_slice(qpos_idx), _as_slice(qvel_idx)
 
-    def _unpack_world(self, row: np.ndarray):
-        """One env's WorldParams (numpy) from its row of the packed world numbers."""
+    def _unpack_world(self, rows: np.ndarray):
+        """WorldParams (numpy) from rows of the packed world numbers: one row gives one env's world, a
+        [k, width] array gives k worlds, each leaf with a leading axis of k."""
         treedef, layout = self._world_layout
+        lead = rows.shape[:-1]
         leaves, at = [], 0
         for shape, dtype in layout:
             size = int(np.prod(shape))
-            leaves.append(row[at:at + size].reshape(shape).astype(dtype))
+            leaves.append(rows[..., at:at + size].reshape(lead + tuple(shape)).astype(dtype))
             at += size
         return jax.tree_util.tree_unflatten(treedef, leaves)
 
@@ -114,10 +116,9 @@ class BatchedMujocoPhysics:
         hit = match.any(0)
         way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
         changed = np.flatnonzero(~hit)
-        for i in changed:
-            scene_lib.apply_world_mujoco(self._models[way[i]][i], self._unpack_world(flat[i]), self.ids,
-                                         self.physics)
         if changed.size:
+            scene_lib.apply_worlds_mujoco([self._models[way[i]][i] for i in changed],
+                                          self._unpack_world(flat[changed]), self.ids, self.physics)
             self._worlds[way[changed], changed] = flat[changed]
         self._last_used[way, np.arange(n)] = self._calls
         return [self._models[w][i] for i, w in enumerate(way)]

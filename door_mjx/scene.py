@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -234,6 +235,9 @@ def world_fields(world: WorldParams, ids: SceneIds, physics: PhysicsConfig, xp=j
     """The model fields that a world sets: {field: [(index, value), ...]}.
 
     `xp` is jax.numpy (traced, for MJX) or numpy (for MuJoCo C models); the values are the same either way.
+    The world's leaves may carry leading batch axes (numpy, many worlds at once: `apply_worlds_mujoco`);
+    each value then carries them too, in front of its own shape. The arithmetic is elementwise float32
+    either way, so a batch gives each world's numbers exactly.
     """
     f = lambda x: xp.asarray(x, dtype=xp.float32)  # noqa: E731
     s = world.hinge_side
@@ -244,12 +248,14 @@ def world_fields(world: WorldParams, ids: SceneIds, physics: PhysicsConfig, xp=j
     knob_z = world.knob_shift_z
     mass = h * DOOR_WIDTH * t * DOOR_DENSITY
     zero = f(0.0) * t
-    stack = lambda *v: xp.stack([f(x) for x in v])  # noqa: E731
-    sel = lambda c, a, b: xp.where(c, a, b)  # noqa: E731
+    stack = lambda *v: xp.stack(xp.broadcast_arrays(*[f(x) for x in v]), axis=-1)  # noqa: E731
 
-    grip_pos = sel(is_lever, stack(sl, s * gh, zero), stack(sl, zero, zero))
-    grip_quat = sel(is_lever, f(Z_TO_Y), f((1.0, 0.0, 0.0, 0.0)))
-    target_pos = sel(is_lever, stack(sl, s * 2 * gh * LEVER_TARGET_FRACTION, zero), stack(sl, zero, zero))
+    sel = lambda c, a, b: xp.where(c, a, b)  # noqa: E731  (a per-world number)
+    vsel = lambda c, a, b: xp.where(c[..., None], a, b)  # noqa: E731  (a per-world vector: its last axis)
+
+    grip_pos = vsel(is_lever, stack(sl, s * gh, zero), stack(sl, zero, zero))
+    grip_quat = vsel(is_lever, f(Z_TO_Y), f((1.0, 0.0, 0.0, 0.0)))
+    target_pos = vsel(is_lever, stack(sl, s * 2 * gh * LEVER_TARGET_FRACTION, zero), stack(sl, zero, zero))
     latch_half = sel(is_lever, 0.5 * (0.15 + world.knob_shift_y + LATCH_OVERHANG), f(0.001))
     latch_r = sel(is_lever, f(LATCH_RADIUS), f(0.004))
     latch_pos = stack(-t / 2, -s * latch_half, zero)
@@ -257,8 +263,8 @@ def world_fields(world: WorldParams, ids: SceneIds, physics: PhysicsConfig, xp=j
     strike_y = -s * (0.15 + STRIKE_GAP + STRIKE_DEPTH / 2)  # world; lever knobs do not shift in y
     strike_z = KNOB_HEIGHT + knob_z + (top - STRIKE_BELOW) / 2
     strike_x = LATCH_RADIUS + STRIKE_GAP + 0.01
-    lever_range = sel(is_lever, stack(-world.lever_range, world.lever_range),
-                      f((-PULL_LOCK_RANGE, PULL_LOCK_RANGE)))
+    lever_range = vsel(is_lever, stack(-world.lever_range, world.lever_range),
+                       f((-PULL_LOCK_RANGE, PULL_LOCK_RANGE)))
     pair_friction = stack(world.knob_friction, world.knob_friction, 0.005, 0.0001, 0.0001)
     return {
         "body_pos": [(ids.door_body, stack(zero, s * KNOB_FROM_HINGE, KNOB_HEIGHT + zero)),
@@ -302,11 +308,22 @@ def apply_world_mjx(model, world: WorldParams, ids: SceneIds, physics: PhysicsCo
 
 def apply_world_mujoco(m: mujoco.MjModel, world: WorldParams, ids: SceneIds, physics: PhysicsConfig):
     """Write one world into a MuJoCo C model in place (the world given as numpy scalars)."""
-    for name, entries in world_fields(world, ids, physics, np).items():
-        arr = getattr(m, name)
-        for i, v in entries:
-            arr[i] = np.asarray(v)
+    apply_worlds_mujoco([m], jax.tree.map(lambda x: np.asarray(x)[None], world), ids, physics)
     return m
+
+
+def apply_worlds_mujoco(models: list[mujoco.MjModel], worlds: WorldParams, ids: SceneIds,
+                        physics: PhysicsConfig):
+    """Write world j (numpy leaves with a leading axis of len(models)) into models[j], in place.
+
+    One `world_fields` over the whole batch: the CPU backend rewrites every env's model at a synchronized
+    episode end, and the per-world numpy work (a few dozen tiny arrays) cost more than the writes."""
+    fields = world_fields(worlds, ids, physics, np)
+    for name, entries in fields.items():
+        for j, m in enumerate(models):
+            arr = getattr(m, name)
+            for i, v in entries:
+                arr[i] = v[j]
 
 
 def contact_slots(mx) -> int:

@@ -152,8 +152,9 @@ def test_sharded_callers_keep_their_worlds_in_their_own_model_copies(monkeypatch
     env = DoorEnv(EnvConfig(backend="mujoco"))
     env._cpu._ways = 2
     writes = []
-    real = cpu_backend.scene_lib.apply_world_mujoco
-    monkeypatch.setattr(cpu_backend.scene_lib, "apply_world_mujoco", lambda *a: (writes.append(1), real(*a))[1])
+    real = cpu_backend.scene_lib.apply_worlds_mujoco
+    monkeypatch.setattr(cpu_backend.scene_lib, "apply_worlds_mujoco",
+                        lambda models, *a: (writes.extend(models), real(models, *a))[1])
     reset, step = jax.jit(jax.vmap(env.reset, in_axes=(0, 0, 0))), jax.jit(jax.vmap(env.step))
     keys = jax.random.split(jax.random.PRNGKey(8), 3)
     shard_a = reset(keys, jnp.array([0, 2, 4]), jnp.arange(3))
@@ -200,3 +201,25 @@ def test_host_buffers_serve_each_batch_size_on_its_own(cenv, cbatched):
     fresh = DoorEnv(EnvConfig(backend="mujoco"))
     np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(fresh.step))(s6, a).obs), np.asarray(first.obs))
     assert {2, 6} <= set(cenv._cpu._bufs)
+
+
+def test_worlds_written_as_one_batch_equal_each_written_alone(cenv):
+    """The backend rewrites every slot whose episode ended in one batch (`scene.apply_worlds_mujoco`,
+    and `_unpack_world` over many rows): each model gets the very numbers that writing its world alone
+    gives, for every task's handle and sides."""
+    ws = [jax.tree.map(np.asarray, worlds.sample_world(i % 6, 40 + i, 11)) for i in range(12)]
+    alone = [scene.apply_world_mujoco(cenv.mj_model.__copy__(), w, cenv.ids, cenv.config.physics) for w in ws]
+    leaves = [jax.tree_util.tree_leaves(w) for w in ws]
+    rows = np.stack([np.concatenate([np.ravel(x).astype(np.float32) for x in ls]) for ls in leaves])
+    phys = cenv._cpu
+    treedef = jax.tree_util.tree_structure(ws[0])
+    phys._world_layout = (treedef, [(np.shape(x), np.asarray(x).dtype) for x in leaves[0]])
+    batch = phys._unpack_world(rows)
+    assert np.asarray(batch.task).shape == (12,) and np.asarray(batch.task).dtype == np.asarray(ws[0].task).dtype
+    together = [cenv.mj_model.__copy__() for _ in ws]
+    scene.apply_worlds_mujoco(together, batch, cenv.ids, cenv.config.physics)
+    names = scene.world_fields(ws[0], cenv.ids, cenv.config.physics, np)
+    for a, b in zip(alone, together):
+        for name in names:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert not all(np.array_equal(alone[0].geom_pos, m.geom_pos) for m in alone[1:])  # the worlds differ
