@@ -34,6 +34,7 @@ class Preset:
     hnppo_task_start: str | None = None
     hnppo_chunk_size: int | None = None  # a chunked (compact) hypernetwork (hnppo_jax/hypernet.py)
     hnppo_hypernet_hidden: tuple[int, ...] | None = None
+    hnppo_base_vector: bool | None = None  # a chunked network's trainable base vector (hnppo_jax/hypernet.py)
     # HN-PPO's loss (None: the paper's, hnppo.HNPPO_LOSS): a hnppo.ppo.PPOLossConfig
     hnppo_loss: object | None = None
     # The task protocol run_cl takes when --protocol is not given (hnppo_jax.protocol.PROTOCOLS). A preset
@@ -89,10 +90,19 @@ COMPACT_ADAPTIVE = dataclasses.replace(
     doc="the compact preset with the previous task's embedding as a task's start and the adaptive-embedding "
         "protocol (use with --method hnppo-fc: a fresh critic at every start and restart).")
 
+# compact-base: compact-adaptive with a trainable base vector beside the chunked body (one number per generated
+# number, shared by every task) and the bias init (head at 0, base at PPO's init: every embedding starts at
+# PPO's initial actor): 27,692 trainable numbers for hnppo-fc, a ratio of 0.83. Why: docs/DECISIONS.md, "A
+# compact hypernetwork (chunked)", H9.
+COMPACT_BASE = dataclasses.replace(
+    COMPACT_ADAPTIVE, name="compact-base", hnppo_hnet_init="bias", hnppo_base_vector=True,
+    doc="the compact-adaptive preset with a trainable base vector beside the chunked body and the bias init "
+        "(27,692 numbers for hnppo-fc, ratio 0.83); use with --method hnppo-fc.")
+
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
                eval_every=1, eval_worlds=2, episode_length=16)
 
-PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, SMOKE)}
+PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, COMPACT_BASE, SMOKE)}
 
 CPU_COST = CPU.doc

@@ -274,7 +274,8 @@ def preset_hnppo_config(preset) -> "HNPPOConfig":
               "critic_lr": preset.hnppo_critic_lr, "head_lr": preset.hnppo_head_lr,
               "hnet_init": preset.hnppo_hnet_init, "update_rule": preset.hnppo_update_rule,
               "task_start": preset.hnppo_task_start, "loss": preset.hnppo_loss,
-              "chunk_size": preset.hnppo_chunk_size, "hypernet_hidden": preset.hnppo_hypernet_hidden}
+              "chunk_size": preset.hnppo_chunk_size, "hypernet_hidden": preset.hnppo_hypernet_hidden,
+              "base_vector": preset.hnppo_base_vector}
     return HNPPOConfig(**{k: v for k, v in values.items() if v is not None})
 
 

@@ -293,6 +293,25 @@ def test_the_compact_adaptive_preset_is_the_h5_runs_flags():
     assert study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact"))["config"] == recorded
 
 
+def test_the_compact_base_preset_is_the_h9_runs_flags():
+    """--preset compact-base with hnppo-fc is the configuration docs/runs/compact-fc-base-0-5-3s ran with
+    flags on compact-adaptive (its study.json records it); its footprint stays below six actors."""
+    from pathlib import Path
+
+    from hnppo_jax.footprint import kept_after_training
+    from hnppo_jax.study import study_identity, study_record
+
+    preset = _config("--method", "hnppo-fc", "--preset", "compact-base")
+    flags = _config("--method", "hnppo-fc", "--preset", "compact-adaptive", "--base-vector", "--hnet-init", "bias")
+    assert preset == flags and preset.hnppo.base_vector and preset.hnppo.hnet_init == "bias"
+    run = Path(__file__).resolve().parents[1] / "docs/runs/compact-fc-base-0-5-3s"
+    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
+    mine = study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact-adaptive"))["config"]
+    assert mine == recorded
+    kept = kept_after_training(mine, 6)
+    assert kept["numbers"] == 27_692 and kept["compression_ratio"] < 1
+
+
 def test_named_presets_are_frozen():
     """A preset's meaning never changes under its name (a changed one gets a new name, as protocols do): the
     entries as defined, its HN-PPO fields left at None where the paper's defaults apply."""
@@ -305,7 +324,7 @@ def test_named_presets_are_frozen():
         d.pop("doc")
         return {k: v for k, v in d.items() if v is not None}
 
-    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "smoke"}
+    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "compact-base", "smoke"}
     assert fields("paper") == {"name": "paper", "num_envs": 8, "rollout_steps": 4096,
                                "updates_per_task": (366, 366, 366, 366, 732, 732), "epochs": 10,
                                "minibatches": 256, "eval_every": 6, "eval_worlds": 100, "episode_length": 128,
@@ -325,6 +344,8 @@ def test_named_presets_are_frozen():
     assert fields("compact") == compact
     assert fields("compact-adaptive") == {**compact, "name": "compact-adaptive",
                                           "hnppo_task_start": "previous-embedding", "protocol": "adaptive-embedding"}
+    assert fields("compact-base") == {**fields("compact-adaptive"), "name": "compact-base", "hnppo_hnet_init": "bias",
+                                      "hnppo_base_vector": True}
     assert fields("smoke") == {"name": "smoke", "num_envs": 4, "rollout_steps": 16, "updates_per_task": (2,) * 6,
                                "epochs": 1, "minibatches": 2, "eval_every": 1, "eval_worlds": 2, "episode_length": 16,
                                "protocol": "paper"}
