@@ -55,6 +55,7 @@ class BatchedMujocoPhysics:
         self._models: list[list[mujoco.MjModel]] = []  # [way][slot]
         self._worlds: np.ndarray | None = None  # [way, slot, world numbers]
         self._calls = 0
+        self.worlds_written = 0  # models rewritten so far (a reset's new world; benchmarks read it)
         self._bufs: dict[int, dict[str, np.ndarray]] = {}
         self._ways = ways  # model copies per slot; None: one per local device, fixed at the first step
         self._datas = [mujoco.MjData(mj_model) for _ in range(self.threads)]
@@ -120,6 +121,7 @@ class BatchedMujocoPhysics:
             scene_lib.apply_worlds_mujoco([self._models[way[i]][i] for i in changed],
                                           self._unpack_world(flat[changed]), self.ids, self.physics)
             self._worlds[way[changed], changed] = flat[changed]
+            self.worlds_written += int(changed.size)
         self._last_used[way, np.arange(n)] = self._calls
         return [self._models[w][i] for i, w in enumerate(way)]
 

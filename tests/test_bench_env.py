@@ -49,6 +49,9 @@ def test_rollout_step_profile_times_every_piece_with_and_without_the_physics(cap
     assert set(ms) == {*rollout_step.PIECES, *(f"jax_{k}" for k in rollout_step.PIECES)}
     assert all(math.isfinite(v) and v > 0 for v in ms.values())
     assert out["rollout_over_env_step"] == round(ms["rollout"] / ms["env_step"], 3)
+    # Episodes as long as a call: the carried pieces meet a new world in every slot at every call, as the
+    # trainer's rollouts do; the env's plain step never resets.
+    assert out["worlds_written_per_call"] == {"env_step": 0, "auto_reset": 3, "rollout": 3}
     assert json_last_line(capsys.readouterr().out) == out
     with pytest.raises(SystemExit):
         rollout_step.main(["--steps", "0"])

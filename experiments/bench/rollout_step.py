@@ -10,10 +10,14 @@ Three jitted ``--steps``-step scans over ``--batch`` envs (env i at task i % 6, 
 - ``rollout``: ``train.make_rollout`` with a fresh PPO actor and critic: the above plus the policy, its
   sample and log-prob, the value, the reward normalizer and the stored transitions.
 
-Each runs with the real physics and with bench.env's pure-JAX stand-in physics (``jax_*``: the JAX side
-alone), all six timed alternately, one call each per round, medians over ``--repeats`` rounds, so every
-ratio is taken under one load. Prints milliseconds per policy step of the whole batch and, last, a JSON
-line with ``auto_reset_over_env_step`` and ``rollout_over_env_step`` (inverse throughputs: > 1 is slower).
+``auto_reset`` and ``rollout`` carry their state from one call to the next, as the trainer does: with
+``--steps`` equal to the episode length every episode ends at a call's last step, so the next call's first
+step meets a new world in every slot and the CPU backend rewrites every env's model (a fixed input state
+would meet only worlds the backend already holds). Each runs with the real physics and with bench.env's
+pure-JAX stand-in physics (``jax_*``: the JAX side alone), all six timed alternately, one call each per
+round, medians over ``--repeats`` rounds, so every ratio is taken under one load. Prints milliseconds per policy step of the whole batch and, last, a JSON
+line with ``auto_reset_over_env_step``, ``rollout_over_env_step`` (inverse throughputs: > 1 is slower) and
+``worlds_written_per_call`` (the models the CPU backend rewrote in one call of each piece).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import statistics
 import time
 
 PIECES = ("env_step", "auto_reset", "rollout")
+CARRIED = ("auto_reset", "rollout")  # their output state is the next call's input
 
 
 def main(argv=None):
@@ -54,9 +59,12 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     from hnppo_jax import train
     from hnppo_jax.networks import NetworkSpec, init_actor, init_critic
 
-    env = DoorEnv(EnvConfig(backend="mujoco", threads=threads))
-    states, actions = bench_inputs(env, batch, steps)
-    config = train.TrainConfig(method="ppo", env=env.config, num_envs=batch, rollout_steps=steps,
+    # Episodes as long as a call, as in the cpu preset (128 and 128): every call ends every episode. Each
+    # piece has its own env, so its own CPU backend: a backend keeps the last worlds of its slots, and pieces
+    # sharing one would rewrite each other's worlds.
+    envs = {name: DoorEnv(EnvConfig(backend="mujoco", threads=threads, episode_length=steps)) for name in PIECES}
+    states, actions = bench_inputs(envs["env_step"], batch, steps)
+    config = train.TrainConfig(method="ppo", env=envs["rollout"].config, num_envs=batch, rollout_steps=steps,
                                updates_per_task=(1,) * 6, eval_every=1, minibatches=1)
     k_actor, k_critic, k_carry = jax.random.split(jax.random.PRNGKey(2), 3)
     actor, critic = init_actor(k_actor, NetworkSpec()), init_critic(k_critic, NetworkSpec())
@@ -65,39 +73,53 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     task = jnp.zeros((), jnp.int32)
 
     def programs():
-        rollout = train.make_rollout(config, env)
+        rollout, reset_env = train.make_rollout(config, envs["rollout"]), envs["auto_reset"]
         return {
-            "env_step": (step_scan(env), (states, actions)),
-            "auto_reset": (jax.jit(lambda s, a: jax.lax.scan(
-                lambda s, a: (jax.vmap(env.auto_reset_step, in_axes=(0, 0, None))(s, a, task)[0], None), s, a)[0]),
-                (states, actions)),
-            "rollout": (jax.jit(lambda c: rollout(c, actor, critic, task)), (carry,)),
+            "env_step": (step_scan(envs["env_step"]), (states, actions)),
+            "auto_reset": (jax.jit(lambda s, a: (jax.lax.scan(
+                lambda s, a: (jax.vmap(reset_env.auto_reset_step, in_axes=(0, 0, None))(s, a, task)[0], None),
+                s, a)[0], a)), (states, actions)),
+            "rollout": (jax.jit(lambda c: (rollout(c, actor, critic, task)[0],)), (carry,)),
         }
+
+    def run(progs, name):
+        """One call; a carrying piece keeps its output as its next input (the trainer's order)."""
+        fn, inputs = progs[name]
+        out = jax.block_until_ready(fn(*inputs))
+        if name in CARRIED:
+            progs[name] = (fn, out)
 
     def compiled(progs):
         # Compile (and warm) now: the physics is read when a program is traced.
-        for fn, inputs in progs.values():
-            jax.block_until_ready(fn(*inputs))
+        for name in progs:
+            run(progs, name)
         return progs
 
     real = compiled(programs())
-    phys = env._cpu
-    saved = phys.step
-    phys.step = stand_in_physics(env)
+    saved = {name: e._cpu.step for name, e in envs.items()}
+    for e in envs.values():
+        e._cpu.step = stand_in_physics(e)
     try:
         jax_side = compiled(programs())
     finally:
-        phys.step = saved
-    timed = {**real, **{f"jax_{k}": v for k, v in jax_side.items()}}
-    times = {k: [] for k in timed}
+        for name, e in envs.items():
+            e._cpu.step = saved[name]
+    times = {k: [] for k in PIECES}
+    times.update({f"jax_{k}": [] for k in PIECES})
+    written = {k: [] for k in PIECES}
     for _ in range(repeats):
-        for name, (fn, inputs) in timed.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*inputs))
-            times[name].append(time.perf_counter() - t0)
+        for prefix, progs in (("", real), ("jax_", jax_side)):
+            for name in PIECES:
+                before = envs[name]._cpu.worlds_written
+                t0 = time.perf_counter()
+                run(progs, name)
+                times[prefix + name].append(time.perf_counter() - t0)
+                if not prefix:
+                    written[name].append(envs[name]._cpu.worlds_written - before)
     ms = {k: statistics.median(v) / steps * 1e3 for k, v in times.items()}
     return {"batch": batch, "steps": steps, "repeats": repeats, "threads": threads,
             "ms_per_step": {k: round(v, 4) for k, v in ms.items()},
+            "worlds_written_per_call": {k: statistics.median(v) for k, v in written.items()},
             "auto_reset_over_env_step": round(ms["auto_reset"] / ms["env_step"], 3),
             "rollout_over_env_step": round(ms["rollout"] / ms["env_step"], 3),
             "jax_rollout_over_jax_env_step": round(ms["jax_rollout"] / ms["jax_env_step"], 3)}
