@@ -62,3 +62,18 @@ def json_last_line(text):
     import json
 
     return json.loads(text.strip().splitlines()[-1])
+
+
+def test_world_writes_bench_times_both_ways_on_identical_models(capsys):
+    import pytest
+
+    from experiments.bench import world_writes
+
+    out = world_writes.main(["--batch", "6", "--rollout-steps", "3", "--repeats", "1"])
+    assert out["identical"] is True and set(out["ms_per_world"]) == {"per_world", "batch"}
+    assert all(v > 0 for v in out["ms_per_world"].values())
+    assert out["ms_per_policy_step"]["batch"] == pytest.approx(out["ms_per_world"]["batch"] * 6 / 3, rel=1e-3)
+    assert json_last_line(capsys.readouterr().out) == out
+    with pytest.raises(SystemExit):
+        world_writes.main(["--batch", "0"])
+    assert "--batch must be >= 1" in capsys.readouterr().err
