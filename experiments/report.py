@@ -63,9 +63,11 @@ def load_run(folder: Path) -> dict:
 
 
 def run_label(r: dict) -> str:
-    beta = (r.get("config") or {}).get("hnppo", {}).get("beta")
-    if r["method"] == "hnppo-fc" and beta == 0.0:
+    hn = (r.get("config") or {}).get("hnppo", {})
+    if r["method"] == "hnppo-fc" and hn.get("beta") == 0.0:
         return "hnppo-fc-beta0"
+    if r["method"].startswith("hnppo") and hn.get("base_vector"):
+        return f"{r['method']}+base"  # the chunked network with its base vector (compact-base): its own row
     return r["method"]
 
 

@@ -189,3 +189,17 @@ def test_compare_runs_each_method_as_run_cl_does_then_reports_and_resumes(runs, 
     with pytest.raises(SystemExit):
         compare.main([*argv, "--out", str(other)])
     assert "holds a different study" in capsys.readouterr().err and not (other / "ppo").exists()
+
+
+def test_a_run_with_the_base_vector_gets_its_own_row_label():
+    """compact-base's runs are hnppo-fc with a base vector: labelled apart, so a protocol table shows them
+    beside compact-adaptive's hnppo-fc instead of one replacing the other."""
+    from experiments.report import run_label
+
+    def run(method, **hn):
+        return {"method": method, "config": {"hnppo": {"beta": 5.0, **hn}}}
+
+    assert run_label(run("hnppo-fc", base_vector=True)) == "hnppo-fc+base"
+    assert run_label(run("hnppo-fc", base_vector=False)) == "hnppo-fc"
+    assert run_label(run("hnppo-fc", beta=0.0)) == "hnppo-fc-beta0"
+    assert run_label({"method": "ppo", "config": {}}) == "ppo"

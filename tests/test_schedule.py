@@ -325,7 +325,8 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
                                             ("hnppo-fc-beta0", "hnppo-fc-beta0-heldout-0-5-3s", "cpu"),
                                             ("hnppo-fc", "compact-fc-adaptive-0-5-3s", "compact-adaptive"),
                                             ("hnppo-fc", "compact-fc-heldout-0-5-3s", "compact-adaptive"),
-                                            ("hnppo-fc", "compact-fc-base-0-5-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-heldout-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
