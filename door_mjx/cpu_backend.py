@@ -9,8 +9,9 @@ rollout.
 Each env slot of the flattened batch has its own MjModel, a copy of the scene's model with that env's
 world written in (`scene.apply_worlds_mujoco`, the same fields and values as the MJX models). A world is
 rewritten only when the world parameters of that slot changed since the last call (a reset), so a step
-writes almost nothing on the host; the slots that changed in one call are rewritten as one batch. With the seeds sharded over several local devices each device calls
-in with its own envs: a slot then keeps one copy per device (`_sync_worlds`).
+writes almost nothing on the host; the slots that changed in one call are rewritten as one batch. With the
+seeds sharded over several local devices each device calls in with its own envs: a slot then keeps one copy
+per device (`_sync_worlds`).
 
 Cost: the callback's inputs cross as one packed float32 array (JAX pays per callback argument), and the
 host arrays of the rollout are allocated once per batch size. Where the remaining time goes (the rollout

@@ -15,8 +15,8 @@ Three jitted ``--steps``-step scans over ``--batch`` envs (env i at task i % 6, 
 step meets a new world in every slot and the CPU backend rewrites every env's model (a fixed input state
 would meet only worlds the backend already holds). Each runs with the real physics and with bench.env's
 pure-JAX stand-in physics (``jax_*``: the JAX side alone), all six timed alternately, one call each per
-round, medians over ``--repeats`` rounds, so every ratio is taken under one load. Prints milliseconds per policy step of the whole batch and, last, a JSON
-line with ``auto_reset_over_env_step``, ``rollout_over_env_step`` (inverse throughputs: > 1 is slower) and
+round, medians over ``--repeats`` rounds, so every ratio is taken under one load. Prints milliseconds per
+policy step of the whole batch and, last, a JSON line with ``auto_reset_over_env_step``, ``rollout_over_env_step`` (inverse throughputs: > 1 is slower) and
 ``worlds_written_per_call`` (the models the CPU backend rewrote in one call of each piece).
 """
 
