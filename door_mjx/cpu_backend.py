@@ -80,6 +80,15 @@ class BatchedMujocoPhysics:
         qvel_idx = np.array([int(np.flatnonzero(s == 2000 + i)[0]) for i in range(self.base.nv)])
         return _as_slice(qpos_idx), _as_slice(qvel_idx)
 
+    def pack_worlds(self, worlds) -> np.ndarray:
+        """Host-side packing of a batch of worlds (leaves with a leading axis of k) into the [k, width]
+        float32 rows that `step` sends across the callback, and the layout `_unpack_world` reads them by:
+        for code (benchmarks, tests) that writes worlds without stepping."""
+        leaves, treedef = jax.tree_util.tree_flatten(worlds)
+        self._world_layout = (treedef, [(np.shape(x)[1:], np.asarray(x).dtype) for x in leaves])
+        k = np.shape(leaves[0])[0]
+        return np.concatenate([np.asarray(x, np.float32).reshape(k, -1) for x in leaves], axis=1)
+
     def _unpack_world(self, rows: np.ndarray):
         """WorldParams (numpy) from rows of the packed world numbers: one row gives one env's world, a
         [k, width] array gives k worlds, each leaf with a leading axis of k."""

@@ -209,11 +209,12 @@ def test_worlds_written_as_one_batch_equal_each_written_alone(cenv):
     gives, for every task's handle and sides."""
     ws = [jax.tree.map(np.asarray, worlds.sample_world(i % 6, 40 + i, 11)) for i in range(12)]
     alone = [scene.apply_world_mujoco(cenv.mj_model.__copy__(), w, cenv.ids, cenv.config.physics) for w in ws]
-    leaves = [jax.tree_util.tree_leaves(w) for w in ws]
-    rows = np.stack([np.concatenate([np.ravel(x).astype(np.float32) for x in ls]) for ls in leaves])
     phys = cenv._cpu
-    treedef = jax.tree_util.tree_structure(ws[0])
-    phys._world_layout = (treedef, [(np.shape(x), np.asarray(x).dtype) for x in leaves[0]])
+    rows = phys.pack_worlds(jax.tree.map(lambda *x: np.stack(x), *ws))
+    # the rows are what the step packs for each env, one world each
+    leaves = [jax.tree_util.tree_leaves(w) for w in ws]
+    for row, ls in zip(rows, leaves):
+        np.testing.assert_array_equal(row, np.concatenate([np.ravel(x).astype(np.float32) for x in ls]))
     batch = phys._unpack_world(rows)
     assert np.asarray(batch.task).shape == (12,) and np.asarray(batch.task).dtype == np.asarray(ws[0].task).dtype
     together = [cenv.mj_model.__copy__() for _ in ws]

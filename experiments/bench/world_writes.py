@@ -50,10 +50,7 @@ def measure(batch: int, rollout_steps: int, repeats: int) -> dict:
     phys = env._cpu
     worlds = jax.jit(jax.vmap(env.world))(jnp.arange(batch) % 6, jnp.arange(batch),
                                           jax.random.split(jax.random.PRNGKey(0), batch))
-    leaves, treedef = jax.tree_util.tree_flatten(worlds)
-    # The backend's packed rows and layout, as `BatchedMujocoPhysics.step` makes them.
-    phys._world_layout = (treedef, [(np.shape(x)[1:], np.asarray(x).dtype) for x in leaves])
-    rows = np.concatenate([np.asarray(x, np.float32).reshape(batch, -1) for x in leaves], axis=1)
+    rows = phys.pack_worlds(worlds)  # the backend's packed rows, as its step sends them
 
     def per_world(models):
         for i, m in enumerate(models):
