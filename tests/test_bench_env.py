@@ -52,10 +52,13 @@ def test_rollout_step_profile_times_every_piece_with_and_without_the_physics(cap
     # Episodes as long as a call: the carried pieces meet a new world in every slot at every call, as the
     # trainer's rollouts do; the env's plain step never resets.
     assert out["worlds_written_per_call"] == {"env_step": 0, "auto_reset": 3, "rollout": 3}
+    # Every real call syncs its worlds; the carried pieces' syncs rewrite models, the plain step's only check.
+    sync = out["world_sync_ms_per_step"]
+    assert set(sync) == set(rollout_step.PIECES) and all(math.isfinite(v) and v > 0 for v in sync.values())
     assert json_last_line(capsys.readouterr().out) == out
     with pytest.raises(SystemExit):
         rollout_step.main(["--steps", "0"])
-    assert "--steps must be >= 1" in capsys.readouterr().err
+    assert "--steps must be positive" in capsys.readouterr().err
 
 
 def json_last_line(text):
@@ -76,4 +79,4 @@ def test_world_writes_bench_times_both_ways_on_identical_models(capsys):
     assert json_last_line(capsys.readouterr().out) == out
     with pytest.raises(SystemExit):
         world_writes.main(["--batch", "0"])
-    assert "--batch must be >= 1" in capsys.readouterr().err
+    assert "--batch must be positive" in capsys.readouterr().err

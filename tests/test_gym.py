@@ -97,7 +97,7 @@ def test_bench_gym_refuses_bad_sizes(capsys):
     for flag in ("--num-envs", "--steps", "--repeats"):
         with pytest.raises(SystemExit) as exc:
             bench_gym.main([flag, "0"])
-        assert exc.value.code == 2 and f"{flag} must be >= 1" in capsys.readouterr().err
+        assert exc.value.code == 2 and f"{flag} must be positive" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -15,17 +15,16 @@ import json
 import statistics
 import time
 
+from experiments.cli_types import int_at_least
+
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--num-envs", type=int, default=128, help="envs stepped together")
-    p.add_argument("--steps", type=int, default=256, help="vector steps per repeat")
-    p.add_argument("--repeats", type=int, default=5, help="timed repeats (medians are quoted)")
+    p.add_argument("--num-envs", type=int_at_least("--num-envs", 1), default=128, help="envs stepped together")
+    p.add_argument("--steps", type=int_at_least("--steps", 1), default=256, help="vector steps per repeat")
+    p.add_argument("--repeats", type=int_at_least("--repeats", 1), default=5, help="timed repeats (medians are quoted)")
     p.add_argument("--task", type=int, default=4, help="task id")
     args = p.parse_args(argv)
-    for name in ("num_envs", "steps", "repeats"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1")
     import jax
     import numpy as np
 

@@ -16,8 +16,10 @@ step meets a new world in every slot and the CPU backend rewrites every env's mo
 would meet only worlds the backend already holds). Each runs with the real physics and with bench.env's
 pure-JAX stand-in physics (``jax_*``: the JAX side alone), all six timed alternately, one call each per
 round, medians over ``--repeats`` rounds, so every ratio is taken under one load. Prints milliseconds per
-policy step of the whole batch and, last, a JSON line with ``auto_reset_over_env_step``, ``rollout_over_env_step`` (inverse throughputs: > 1 is slower) and
-``worlds_written_per_call`` (the models the CPU backend rewrote in one call of each piece).
+policy step of the whole batch and, last, a JSON line with ``auto_reset_over_env_step``,
+``rollout_over_env_step`` (inverse throughputs: > 1 is slower), ``worlds_written_per_call`` (the models the
+CPU backend rewrote in one call of each piece) and ``world_sync_ms_per_step`` (the time inside the backend's
+world sync, the cache check and the rewrites, per policy step of each real piece).
 """
 
 from __future__ import annotations
@@ -28,20 +30,19 @@ import os
 import statistics
 import time
 
+from experiments.cli_types import int_at_least
+
 PIECES = ("env_step", "auto_reset", "rollout")
 CARRIED = ("auto_reset", "rollout")  # their output state is the next call's input
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batch", type=int, default=128, help="envs (the cpu preset trains 128)")
-    p.add_argument("--steps", type=int, default=128, help="policy steps per timed call (the cpu preset's rollout)")
-    p.add_argument("--repeats", type=int, default=5, help="rounds; each times every program once")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 2)
+    p.add_argument("--batch", type=int_at_least("--batch", 1), default=128, help="envs (the cpu preset trains 128)")
+    p.add_argument("--steps", type=int_at_least("--steps", 1), default=128, help="policy steps per timed call (the cpu preset's rollout)")
+    p.add_argument("--repeats", type=int_at_least("--repeats", 1), default=5, help="rounds; each times every program once")
+    p.add_argument("--threads", type=int_at_least("--threads", 1), default=os.cpu_count() or 2)
     args = p.parse_args(argv)
-    for name in ("batch", "steps", "repeats", "threads"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     out = measure(args.batch, args.steps, args.repeats, args.threads)
     for key in PIECES:
         print(f"{key:>10}: {out['ms_per_step'][key]:.3f} ms per step "
@@ -107,19 +108,40 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     times = {k: [] for k in PIECES}
     times.update({f"jax_{k}": [] for k in PIECES})
     written = {k: [] for k in PIECES}
-    for _ in range(repeats):
-        for prefix, progs in (("", real), ("jax_", jax_side)):
-            for name in PIECES:
-                before = envs[name]._cpu.worlds_written
-                t0 = time.perf_counter()
-                run(progs, name)
-                times[prefix + name].append(time.perf_counter() - t0)
-                if not prefix:
-                    written[name].append(envs[name]._cpu.worlds_written - before)
+    synced = {k: [] for k in PIECES}
+    in_sync = {k: 0.0 for k in PIECES}
+
+    def timed_sync(name, sync):
+        # An instance attribute over the method: the host step looks it up at every call.
+        def wrapper(flat):
+            t0 = time.perf_counter()
+            try:
+                return sync(flat)
+            finally:
+                in_sync[name] += time.perf_counter() - t0
+        return wrapper
+
+    for name, e in envs.items():
+        e._cpu._sync_worlds = timed_sync(name, e._cpu._sync_worlds)
+    try:
+        for _ in range(repeats):
+            for prefix, progs in (("", real), ("jax_", jax_side)):
+                for name in PIECES:
+                    before, sync_before = envs[name]._cpu.worlds_written, in_sync[name]
+                    t0 = time.perf_counter()
+                    run(progs, name)
+                    times[prefix + name].append(time.perf_counter() - t0)
+                    if not prefix:
+                        written[name].append(envs[name]._cpu.worlds_written - before)
+                        synced[name].append(in_sync[name] - sync_before)
+    finally:
+        for e in envs.values():
+            del e._cpu._sync_worlds
     ms = {k: statistics.median(v) / steps * 1e3 for k, v in times.items()}
     return {"batch": batch, "steps": steps, "repeats": repeats, "threads": threads,
             "ms_per_step": {k: round(v, 4) for k, v in ms.items()},
             "worlds_written_per_call": {k: statistics.median(v) for k, v in written.items()},
+            "world_sync_ms_per_step": {k: round(statistics.median(v) / steps * 1e3, 4) for k, v in synced.items()},
             "auto_reset_over_env_step": round(ms["auto_reset"] / ms["env_step"], 3),
             "rollout_over_env_step": round(ms["rollout"] / ms["env_step"], 3),
             "jax_rollout_over_jax_env_step": round(ms["jax_rollout"] / ms["jax_env_step"], 3)}

@@ -20,16 +20,15 @@ import json
 import statistics
 import time
 
+from experiments.cli_types import int_at_least
+
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batch", type=int, default=128, help="worlds written per reset (the cpu preset's envs)")
-    p.add_argument("--rollout-steps", type=int, default=128, help="policy steps per rollout (the cpu preset's)")
-    p.add_argument("--repeats", type=int, default=7, help="rounds; each times both ways once")
+    p.add_argument("--batch", type=int_at_least("--batch", 1), default=128, help="worlds written per reset (the cpu preset's envs)")
+    p.add_argument("--rollout-steps", type=int_at_least("--rollout-steps", 1), default=128, help="policy steps per rollout (the cpu preset's)")
+    p.add_argument("--repeats", type=int_at_least("--repeats", 1), default=7, help="rounds; each times both ways once")
     args = p.parse_args(argv)
-    for name in ("batch", "rollout_steps", "repeats"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     out = measure(args.batch, args.rollout_steps, args.repeats)
     for way in ("per_world", "batch"):
         print(f"{way:>9}: {out['ms_per_world'][way]:.4f} ms per world, "
