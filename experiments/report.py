@@ -63,12 +63,21 @@ def load_run(folder: Path) -> dict:
 
 
 def run_label(r: dict) -> str:
+    """The row a run speaks for: its method, marked where its network or penalty is not its method's usual
+    one, so that two such runs sit side by side in a table instead of one replacing the other."""
     hn = (r.get("config") or {}).get("hnppo", {})
     if r["method"] == "hnppo-fc" and hn.get("beta") == 0.0:
         return "hnppo-fc-beta0"
+    label = r["method"]
     if r["method"].startswith("hnppo") and hn.get("base_vector"):
-        return f"{r['method']}+base"  # the chunked network with its base vector (compact-base): its own row
-    return r["method"]
+        label += "+base"  # the chunked network with its base vector (compact-base)
+    if r["method"].startswith("hnppo") and hn.get("chunk_size") and "beta" in hn:  # a compact network
+        from experiments.presets import PRESETS
+
+        preset = PRESETS.get(r.get("preset"))
+        if preset is not None and preset.hnppo_beta is not None and hn["beta"] != preset.hnppo_beta:
+            label += f" (beta {hn['beta']:g})"  # another penalty strength than its preset's (H10)
+    return label
 
 
 def optimizer_summary(r: dict) -> str:

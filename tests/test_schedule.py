@@ -316,6 +316,10 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
         TaskProtocol(restart_every=3, restart_check="best")
 
 
+# The flags a replayed study ran with beside its preset (H10: compact-base at a softer penalty).
+REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5")}
+
+
 @pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
                                             ("hnppo", "hnppo-heldout-0-5-3s", "cpu"), ("ppo-stored", "ppo-stored-heldout-0-5-3s", "cpu"),
                                             ("hnppo-fc", "hnppo-fc-heldout-0-5-3s", "cpu"),
@@ -326,7 +330,8 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
                                             ("hnppo-fc", "compact-fc-adaptive-0-5-3s", "compact-adaptive"),
                                             ("hnppo-fc", "compact-fc-heldout-0-5-3s", "compact-adaptive"),
                                             ("hnppo-fc", "compact-fc-base-0-5-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-heldout-0-5-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-heldout-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-beta05-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
@@ -338,7 +343,7 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
 
     run = Path(__file__).resolve().parent.parent / "docs" / "runs" / folder
     recorded = json.loads((run / "results.json").read_text())
-    config = _config("--method", method, "--preset", preset)
+    config = _config("--method", method, "--preset", preset, *REPLAYED_FLAGS.get(folder, ()))
     assert config.protocol.name == ("adaptive" if preset == "cpu" else "adaptive-embedding")
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
