@@ -317,7 +317,8 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
 
 
 # The flags a replayed study ran with beside its preset (H10: compact-base at a softer penalty).
-REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5")}
+REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
+                  "compact-fc-base-beta05-heldout-0-5-3s": ("--beta", "0.5")}
 
 
 @pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
@@ -331,7 +332,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5")}
                                             ("hnppo-fc", "compact-fc-heldout-0-5-3s", "compact-adaptive"),
                                             ("hnppo-fc", "compact-fc-base-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-heldout-0-5-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-beta05-0-5-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-beta05-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-beta05-heldout-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
