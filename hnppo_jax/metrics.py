@@ -97,7 +97,13 @@ def interval_estimates(values: Sequence[float], reps: int = 2000, seed: int = 0)
     """The interquartile mean of per-seed ``values`` with its 95% stratified-bootstrap interval (rliable,
     Agarwal et al., NeurIPS 2021, "Deep RL at the Edge of the Statistical Precipice": with few seeds a
     mean +- SEM hides how wide the uncertainty is), and the mean +- SEM beside them. Deterministic: the
-    bootstrap draws from ``seed``. Returns ``{"iqm", "low", "high", "mean", "sem", "n"}``."""
+    bootstrap draws from ``seed``, whatever numpy's global generator holds, and leaves that generator as it
+    was. Returns ``{"iqm", "low", "high", "mean", "sem", "n"}``.
+
+    Why the global generator is seeded here: rliable 1.2's ``StratifiedBootstrap.update_indices`` draws its
+    resamples with ``np.random.choice`` and ignores the ``random_state`` it is given, so the interval
+    otherwise depends on whatever ran before in the process (a CI run's report test read 0.981 where an
+    isolated run read 0.978)."""
     import warnings
 
     from rliable import library as rly
@@ -106,10 +112,16 @@ def interval_estimates(values: Sequence[float], reps: int = 2000, seed: int = 0)
     scores = np.asarray([float(v) for v in values], np.float64).reshape(-1, 1)  # [runs, one task]
     if scores.size == 0 or not np.all(np.isfinite(scores)):
         raise ValueError(f"interval_estimates needs finite per-seed values, got {list(values)!r}")
-    with warnings.catch_warnings():  # arch warns that RandomState will be replaced; it is what rliable takes
-        warnings.simplefilter("ignore", FutureWarning)
-        point, ci = rly.get_interval_estimates({"x": scores}, lambda x: np.array([rly_metrics.aggregate_iqm(x)]),
-                                               reps=reps, random_state=np.random.RandomState(seed))
+    outside = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch warns that RandomState will be replaced; it is what rliable takes
+            warnings.simplefilter("ignore", FutureWarning)
+            point, ci = rly.get_interval_estimates(
+                {"x": scores}, lambda x: np.array([rly_metrics.aggregate_iqm(x)]), reps=reps,
+                random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(outside)
     return {"iqm": float(point["x"][0]), "low": float(ci["x"][0][0]), "high": float(ci["x"][1][0]),
             "mean": float(scores.mean()), "sem": float(scores.std(ddof=0) / np.sqrt(scores.shape[0])),
             "n": int(scores.shape[0])}

@@ -246,6 +246,15 @@ def test_interval_estimates_are_rliables_iqm_with_a_reproducible_interval():
     assert est["iqm"] == pytest.approx(0.95)  # the middle two of four
     assert est["low"] <= est["iqm"] <= est["high"] and est["mean"] == pytest.approx(0.775)
     assert interval_estimates([0.2, 0.9, 1.0, 1.0]) == est  # the bootstrap's draws are seeded
+    # whatever numpy's global generator holds (rliable draws from it), and that generator is left as it was
+    window = [0.9780952107338678, 0.9880952011971247, 0.9866666311309451]
+    np.random.seed(0)
+    want = interval_estimates(window)
+    for outside in (0, 2982, 3644):  # 2982 and 3644 moved the low end to 0.981 when only random_state was seeded
+        np.random.seed(outside)
+        before = np.random.get_state()[1].copy()
+        assert interval_estimates(window) == want, outside
+        assert (np.random.get_state()[1] == before).all()
     assert interval_estimates([0.5, 0.5, 0.5])["low"] == 0.5
     with pytest.raises(ValueError, match="finite per-seed values"):
         interval_estimates([0.5, float("nan")])
