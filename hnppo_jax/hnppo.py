@@ -101,6 +101,12 @@ class HNPPOConfig:
     (orthogonal, gain sqrt(2)) into the new task's slot by the same head solve, the generated counterpart of
     HN-PPO+fc's fresh critic; with ``transfer-gated`` it is reset whichever way the gate goes. Why:
     docs/DECISIONS.md, "The critic reset".
+
+    ``own_log_std`` (paper rule): the current task's policy log std is a trainable vector of its own,
+    outside the hypernetwork, set to PPO's init (0: std 1) at every task start and restart and trained by
+    the joint clip and an Adam at ``lr``; the generated log std is not used. Evaluation takes the mean
+    action, so what a task keeps is unchanged. Why: a chunked network's restarts otherwise explore with the
+    std its shared weights learned on earlier tasks (docs/DECISIONS.md, H11).
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -131,6 +137,7 @@ class HNPPOConfig:
     transfer_threshold: float = 0.5
     transfer_worlds: int = 32
     start_keep: float = 0.5
+    own_log_std: bool = False
 
     def __post_init__(self):
         if not isinstance(self.network, NetworkSpec):
@@ -177,6 +184,11 @@ class HNPPOConfig:
                 isinstance(self.start_keep, (int, float)) and 0.0 < self.start_keep < 1.0):
             raise ValueError(f"HNPPOConfig.start_keep (the previous network's share in the shrink-and-perturb "
                              f"start) must be in (0, 1), got {self.start_keep!r}")
+        if not isinstance(self.own_log_std, bool):
+            raise ValueError(f"HNPPOConfig.own_log_std must be a bool, got {self.own_log_std!r}")
+        if self.own_log_std and self.update_rule != "paper":
+            raise ValueError("HNPPOConfig.own_log_std needs update_rule='paper' (the output rule's step is solved "
+                             "into the generated network, log std included)")
         group_rates = (self.head_lr, self.head_bias_lr, self.hidden_lr, self.embedding_lr)
         if self.update_rule == "output" and any(v is not None for v in group_rates):
             raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
@@ -223,6 +235,9 @@ class HNPPOState:
     # task_start="transfer-gated": the previous network's success on this task at its start (-1: none
     # measured); None otherwise, so that the other starts' states (and checkpoints) keep their structure.
     start_transfer: jax.Array | None = None
+    # own_log_std: the current task's log std and its Adam state; None otherwise (the same structure rule).
+    log_std: jax.Array | None = None
+    log_std_opt_state: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,6 +245,7 @@ class HNPPOOptimizers:
     theta: optax.GradientTransformation
     embedding: optax.GradientTransformation
     critic: optax.GradientTransformation
+    log_std: optax.GradientTransformation
 
 
 def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
@@ -253,7 +269,16 @@ def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
     return HNPPOOptimizers(
         theta=theta_opt,
         embedding=adam(config.lr if config.embedding_lr is None else config.embedding_lr),
-        critic=adam(config.lr if config.critic_lr is None else config.critic_lr))
+        critic=adam(config.lr if config.critic_lr is None else config.critic_lr),
+        log_std=adam(config.lr))
+
+
+def _fresh_log_std(opts: HNPPOOptimizers, config: HNPPOConfig) -> dict:
+    """PPO's initial log std (0) with a new Adam state, under ``own_log_std``; None fields otherwise."""
+    if not config.own_log_std:
+        return {"log_std": None, "log_std_opt_state": None}
+    log_std = jnp.zeros((config.network.action_dim,), jnp.float32)
+    return {"log_std": log_std, "log_std_opt_state": opts.log_std.init(log_std)}
 
 
 def paced_rates(theta: Params, pace: float, spec: HypernetSpec, key: jax.Array | None = None,
@@ -298,7 +323,8 @@ def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
         embedding_opt_state=opts.embedding.init(embeddings[0]),
         critic_opt_state=None if critic is None else opts.critic.init(critic),
         skipped_steps=jnp.zeros((), jnp.int32),
-        start_transfer=jnp.full((), -1.0, jnp.float32) if config.task_start == "transfer-gated" else None)
+        start_transfer=jnp.full((), -1.0, jnp.float32) if config.task_start == "transfer-gated" else None,
+        **_fresh_log_std(opts, config))
 
 
 def _theta_opt_init(opts: HNPPOOptimizers, theta: Params, config: HNPPOConfig) -> Any:
@@ -369,7 +395,8 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         critic=critic,
         theta_opt_state=_theta_opt_init(opts, theta, config),
         embedding_opt_state=opts.embedding.init(row),
-        critic_opt_state=None if critic is None else opts.critic.init(critic))
+        critic_opt_state=None if critic is None else opts.critic.init(critic),
+        **_fresh_log_std(opts, config))
 
 
 def _source_slot(task_id: jax.Array, source: jax.Array | int | None) -> jax.Array:
@@ -417,10 +444,14 @@ def _start_at_previous(theta: Params, embeddings: jax.Array, targets: jax.Array,
 
 
 def task_params(state: HNPPOState, task_id: jax.Array | int, config: HNPPOConfig) -> tuple[Params, Params]:
-    """``(actor, critic)`` for task ``task_id``: generated actor; generated or fresh critic."""
+    """``(actor, critic)`` for task ``task_id``: generated actor (with ``own_log_std``, the current task's
+    own log std; evaluation reads only the mean); generated or fresh critic."""
     generated = generate_params(state.theta, state.embeddings[task_id], config.hypernet_spec)
     critic = generated["critic"] if config.generated_critic else state.critic
-    return generated["actor"], critic
+    actor = generated["actor"]
+    if config.own_log_std:
+        actor = {**actor, "log_std": state.log_std}
+    return actor, critic
 
 
 def clip_by_joint_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
@@ -446,21 +477,22 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
     spec = config.hypernet_spec
     opts = make_optimizers(config)
 
-    def objective(theta, embedding, critic, batch):
+    def objective(theta, embedding, critic, log_std, batch):
         generated = generate_params(theta, embedding, spec)
         critic_params = generated["critic"] if config.generated_critic else critic
-        return loss_fn(generated["actor"], critic_params, batch)
+        actor = generated["actor"] if log_std is None else {**generated["actor"], "log_std": log_std}
+        return loss_fn(actor, critic_params, batch)
 
     def update_step(state: HNPPOState, batch: Any) -> tuple[HNPPOState, dict]:
         task_id = state.task_id
         embedding = state.embeddings[task_id]
 
-        # 1. loss and gradient over (theta, current embedding, fresh critic or None).
-        (loss, aux), grads = jax.value_and_grad(objective, argnums=(0, 1, 2), has_aux=True)(
-            state.theta, embedding, state.critic, batch)
+        # 1. loss and gradient over (theta, current embedding, fresh critic or None, own log std or None).
+        (loss, aux), grads = jax.value_and_grad(objective, argnums=(0, 1, 2, 3), has_aux=True)(
+            state.theta, embedding, state.critic, state.log_std, batch)
         # 2. one joint global-norm clip.
-        (g_theta, g_embedding, g_critic), grad_norm = clip_by_joint_norm(grads, config.max_grad_norm)
-        clipped_norm = optax.tree.norm((g_theta, g_embedding, g_critic))
+        (g_theta, g_embedding, g_critic, g_log_std), grad_norm = clip_by_joint_norm(grads, config.max_grad_norm)
+        clipped_norm = optax.tree.norm((g_theta, g_embedding, g_critic, g_log_std))
 
         # 3. the embedding's step.
         emb_update, embedding_opt_state = opts.embedding.update(g_embedding, state.embedding_opt_state, embedding)
@@ -487,13 +519,18 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         if not config.generated_critic:
             critic_update, critic_opt_state = opts.critic.update(g_critic, state.critic_opt_state, state.critic)
             critic = optax.apply_updates(state.critic, critic_update)
+        log_std, log_std_opt_state = state.log_std, state.log_std_opt_state
+        if config.own_log_std:
+            log_std_update, log_std_opt_state = opts.log_std.update(g_log_std, state.log_std_opt_state, log_std)
+            log_std = optax.apply_updates(log_std, log_std_update)
 
         reg_grad_norm = optax.tree.norm(g_reg)
         finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
                   & jnp.isfinite(reg_grad_norm))
         stepped = state.replace(theta=theta, embeddings=embeddings, critic=critic,
                                 theta_opt_state=theta_opt_state, embedding_opt_state=embedding_opt_state,
-                                critic_opt_state=critic_opt_state)
+                                critic_opt_state=critic_opt_state, log_std=log_std,
+                                log_std_opt_state=log_std_opt_state)
         return _guarded(state, stepped, finite, {"loss": loss, **aux, "grad_norm": grad_norm,
                                                  "clipped_grad_norm": clipped_norm, "reg_loss": reg_loss,
                                                  "reg_grad_norm": reg_grad_norm})

@@ -238,3 +238,61 @@ def test_a_base_vector_and_its_init_refuse_what_they_cannot_do(kwargs, message):
 
     with pytest.raises(ValueError, match=message):
         HNPPOConfig(hypernet_hidden=(64, 64), task_start="previous-embedding", **kwargs)
+
+
+def test_an_own_log_std_starts_at_ppos_init_at_every_start_trains_and_is_what_the_policy_reads():
+    """own_log_std: the task's log std is its own vector, 0 at each start (a restart too), moved by the
+    update step with the rest, and the actor that acts reads it in place of the generated one; the
+    generated mean is unchanged."""
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task, task_params
+    from hnppo_jax.ppo import PPOBatch
+
+    cfg = HNPPOConfig(generated_critic=False, hypernet_hidden=(64, 64), chunk_size=256, base_vector=True,
+                      hnet_init="bias", task_start="previous-embedding", lr=1e-2, max_grad_norm=1.0, beta=5.0,
+                      own_log_std=True)
+    plain = dataclasses.replace(cfg, own_log_std=False)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    np.testing.assert_array_equal(state.log_std, np.zeros(6))
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    # wide actions at low likelihood: the loss wants a larger std
+    batch = PPOBatch(obs=jax.random.normal(k[0], (64, 15)), actions=3.0 * jax.random.normal(k[1], (64, 6)),
+                     old_log_probs=jnp.full((64,), -30.0), old_values=jnp.zeros(64),
+                     advantages=jnp.abs(jax.random.normal(k[2], (64,))), returns=jax.random.normal(k[3], (64,)))
+    step = jax.jit(make_update_step(cfg))
+    s = state
+    for _ in range(3):
+        s, m = step(s, batch)
+    assert int(m["nonfinite"]) == 0 and float(jnp.min(jnp.abs(s.log_std))) > 0
+    actor, _ = task_params(s, 0, cfg)
+    generated, _ = task_params(s, 0, plain)
+    np.testing.assert_array_equal(actor["log_std"], s.log_std)
+    np.testing.assert_array_equal(actor["mean"]["weight"], generated["mean"]["weight"])
+    assert not np.allclose(generated["log_std"], s.log_std)
+    for task in (0, 1):  # a restart of the task and the next task both begin at PPO's std again
+        again = start_task(s, task, jax.random.PRNGKey(5), cfg)
+        np.testing.assert_array_equal(again.log_std, np.zeros(6))
+        fresh = jax.tree_util.tree_leaves(start_task(state, task, jax.random.PRNGKey(5), cfg).log_std_opt_state)
+        for a, b in zip(jax.tree_util.tree_leaves(again.log_std_opt_state), fresh):  # Adam restarted too
+            np.testing.assert_array_equal(a, b)
+    # without it the state keeps its structure (checkpoints of earlier studies load) and acts on the generated std
+    assert start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain).log_std is None
+
+
+def test_an_own_log_std_is_refused_where_the_step_is_solved(capsys):
+    from experiments import run_cl
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    with pytest.raises(ValueError, match="own_log_std needs update_rule='paper'"):
+        HNPPOConfig(update_rule="output", own_log_std=True)
+    with pytest.raises(ValueError, match="own_log_std must be a bool"):
+        HNPPOConfig(own_log_std=1)
+    parser = run_cl.build_parser()
+    base = ["--out", "x", "--tasks", "0-2", "--seeds", "1"]
+    config = run_cl.build_config(parser.parse_args(
+        ["--method", "hnppo-fc", "--preset", "compact-base", "--own-log-std", *base]), parser)
+    assert config.hnppo.own_log_std and config.hnppo.chunk_size > 0
+    for argv, message in ((["--method", "hnppo", "--preset", "cpu", "--own-log-std"], "needs update_rule='paper'"),
+                          (["--method", "ppo", "--own-log-std"], "apply to the hnppo methods")):
+        with pytest.raises(SystemExit):
+            run_cl.build_config(parser.parse_args([*argv, *base]), parser)
+        assert message in capsys.readouterr().err

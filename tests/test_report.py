@@ -202,10 +202,12 @@ def test_a_run_with_the_base_vector_gets_its_own_row_label():
     assert run_label(run("hnppo-fc", base_vector=True)) == "hnppo-fc+base"
     assert run_label(run("hnppo-fc", base_vector=False)) == "hnppo-fc"
     assert run_label(run("hnppo-fc", beta=0.0)) == "hnppo-fc-beta0"
-    # A base-vector run whose beta is not its preset's (H10's 0.5 on compact-base's 5) gets a row of its own.
     # A compact run whose beta is not its preset's (H10's 0.5 on compact-base's 5) gets a row of its own.
     compact = {"chunk_size": 256, "base_vector": True}
     assert run_label({**run("hnppo-fc", **compact, beta=0.5), "preset": "compact-base"}) == \
         "hnppo-fc+base (beta 0.5)"
     assert run_label({**run("hnppo-fc", **compact), "preset": "compact-base"}) == "hnppo-fc+base"
+    # and one with the task's own log std (H11)
+    assert run_label({**run("hnppo-fc", **compact, own_log_std=True), "preset": "compact-base"}) == \
+        "hnppo-fc+base+own-std"
     assert run_label({"method": "ppo", "config": {}}) == "ppo"

@@ -269,3 +269,24 @@ def test_step_size_probe_measures_every_actor_layer_and_refuses_bad_input(runs, 
     with pytest.raises(SystemExit):
         step_size.main(["--chunks", "0", "--", "--method", "ppo", *SMOKE])
     assert "--chunks must be >= 1" in capsys.readouterr().err
+
+
+def test_log_std_probe_reads_the_std_each_task_generates_and_refuses_what_it_cannot_read(runs, capsys):
+    """experiments.probes.log_std: after task 1 the penalty holds task 0's network at its record, so the probe's
+    task-0 figure (generated from the checkpoint's theta and embedding) is the record's log std, read from
+    the other end of the flat vector's layout; a PPO study and a missing checkpoint are refused in a line."""
+    import orbax.checkpoint as ocp
+
+    from experiments.probes import log_std
+
+    _, outs = runs
+    got = log_std.main([str(outs["hnppo"]), "--after", "1"])
+    assert got["after"] == 1 and np.array(got["per_seed"]).shape == (2, 2) and got["base"] is None
+    agents = ocp.PyTreeCheckpointer().restore((outs["hnppo"] / "checkpoints" / "after_task_1").absolute())["agents"]
+    cfg = json.loads((outs["hnppo"] / "study.json").read_text())["config"]
+    record = np.asarray(agents["targets"])[:, 0, log_std.log_std_slice(cfg["hnppo"]["network"])].mean(-1)
+    np.testing.assert_allclose(np.array(got["per_seed"])[:, 0], record, atol=2e-4)
+    assert "seed 1: task 0" in capsys.readouterr().out
+    for argv, message in (([str(outs["ppo"])], "a ppo study"), ([str(outs["hnppo"]), "--after", "4"], "no checkpoint after task 4")):
+        with pytest.raises(SystemExit, match=message):
+            log_std.main(argv)
