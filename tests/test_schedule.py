@@ -316,9 +316,11 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
         TaskProtocol(restart_every=3, restart_check="best")
 
 
-# The flags a replayed study ran with beside its preset (H10: compact-base at a softer penalty).
+# The flags a replayed study ran with beside its preset (H10: compact-base at a softer penalty; H11: the
+# task's own log std).
 REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
-                  "compact-fc-base-beta05-heldout-0-5-3s": ("--beta", "0.5")}
+                  "compact-fc-base-beta05-heldout-0-5-3s": ("--beta", "0.5"),
+                  "compact-fc-base-ownstd-0-2-3s": ("--own-log-std",)}
 
 
 @pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
@@ -333,7 +335,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-heldout-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-beta05-0-5-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-beta05-heldout-0-5-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-beta05-heldout-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-ownstd-0-2-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's

@@ -151,6 +151,18 @@ def step_scan(env):
     return jax.jit(lambda s, acts: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, acts)[0])
 
 
+def time_calls(fn, record):
+    """``fn`` wrapped so that each call's wall time (seconds) goes to ``record``: the profiles put it as an
+    instance attribute over a backend method, which the host step looks up at every call."""
+    def wrapper(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            record(time.perf_counter() - t0)
+    return wrapper
+
+
 def stand_in_physics(env):
     """A cheap pure-JAX function with the CPU backend's ``step(world, qpos, qvel, ctrl)`` signature and shapes:
     patched in for ``env._cpu.step``, a program times its JAX side alone."""
@@ -285,12 +297,7 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
     spent = {"host": [], "sync": [], "rollout": []}
 
     def timed(name, fn):
-        def wrapper(*a, **k):
-            t0 = time.perf_counter()
-            out = fn(*a, **k)
-            spent[name].append(time.perf_counter() - t0)
-            return out
-        return wrapper
+        return time_calls(fn, spent[name].append)
 
     real_sync, real_rollout = phys._sync_worlds, phys._rollout
     phys._host_step, phys._sync_worlds = timed("host", real_host), timed("sync", real_sync)

@@ -56,7 +56,7 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     import jax.numpy as jnp
 
     from door_mjx.env import DoorEnv, EnvConfig
-    from experiments.bench.env import bench_inputs, stand_in_physics, step_scan
+    from experiments.bench.env import bench_inputs, stand_in_physics, step_scan, time_calls
     from hnppo_jax import train
     from hnppo_jax.networks import NetworkSpec, init_actor, init_critic
 
@@ -111,18 +111,11 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     synced = {k: [] for k in PIECES}
     in_sync = {k: 0.0 for k in PIECES}
 
-    def timed_sync(name, sync):
-        # An instance attribute over the method: the host step looks it up at every call.
-        def wrapper(flat):
-            t0 = time.perf_counter()
-            try:
-                return sync(flat)
-            finally:
-                in_sync[name] += time.perf_counter() - t0
-        return wrapper
+    def add_to(name):
+        return lambda seconds: in_sync.__setitem__(name, in_sync[name] + seconds)
 
     for name, e in envs.items():
-        e._cpu._sync_worlds = timed_sync(name, e._cpu._sync_worlds)
+        e._cpu._sync_worlds = time_calls(e._cpu._sync_worlds, add_to(name))
     try:
         for _ in range(repeats):
             for prefix, progs in (("", real), ("jax_", jax_side)):
