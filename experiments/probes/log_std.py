@@ -6,7 +6,9 @@ in an HN study's checkpoint, per seed (and a base vector's share of it).
 A task's network is what a later task's start or restart begins at (previous-embedding, or an
 earlier task's embedding), so its log std is the std that those attempts explore with. A probe for one
 hypothesis (docs/DECISIONS.md, "A compact hypernetwork (chunked)", H11). It reads the study's
-``checkpoints/after_task_<k>`` (the last one unless ``--after``); it writes nothing.
+``checkpoints/after_task_<k>`` (the last one unless ``--after``); it writes nothing. Under ``--own-log-std``
+the generated log std is not what acts (the task's own vector is), and the probe's figures are not the
+exploration.
 """
 
 from __future__ import annotations
