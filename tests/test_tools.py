@@ -272,9 +272,10 @@ def test_step_size_probe_measures_every_actor_layer_and_refuses_bad_input(runs, 
 
 
 def test_log_std_probe_reads_the_std_each_task_generates_and_refuses_what_it_cannot_read(runs, capsys):
-    """experiments.probes.log_std: after task 1 the penalty holds task 0's network at its record, so the probe's
-    task-0 figure (generated from the checkpoint's theta and embedding) is the record's log std, read from
-    the other end of the flat vector's layout; a PPO study and a missing checkpoint are refused in a line."""
+    """experiments.probes.log_std: task 1's start records task 0's network as theta left it, so the probe's
+    task-0 figure after task 0 (generated from that checkpoint's theta and embedding) is the log std of
+    the record in the next checkpoint, read from the flat vector's layout; a PPO study and a missing
+    checkpoint are refused in a line."""
     import orbax.checkpoint as ocp
 
     from experiments.probes import log_std
@@ -282,10 +283,12 @@ def test_log_std_probe_reads_the_std_each_task_generates_and_refuses_what_it_can
     _, outs = runs
     got = log_std.main([str(outs["hnppo"]), "--after", "1"])
     assert got["after"] == 1 and np.array(got["per_seed"]).shape == (2, 2) and got["base"] is None
+    got = log_std.main([str(outs["hnppo"]), "--after", "0"])
+    assert np.array(got["per_seed"]).shape == (2, 1)
     agents = ocp.PyTreeCheckpointer().restore((outs["hnppo"] / "checkpoints" / "after_task_1").absolute())["agents"]
     cfg = json.loads((outs["hnppo"] / "study.json").read_text())["config"]
     record = np.asarray(agents["targets"])[:, 0, log_std.log_std_slice(cfg["hnppo"]["network"])].mean(-1)
-    np.testing.assert_allclose(np.array(got["per_seed"])[:, 0], record, atol=2e-4)
+    np.testing.assert_allclose(np.array(got["per_seed"])[:, 0], record, atol=1e-4)  # the probe rounds to 4 places
     assert "seed 1: task 0" in capsys.readouterr().out
     for argv, message in (([str(outs["ppo"])], "a ppo study"), ([str(outs["hnppo"]), "--after", "4"], "no checkpoint after task 4")):
         with pytest.raises(SystemExit, match=message):
