@@ -279,6 +279,7 @@ def test_log_std_probe_reads_the_std_each_task_generates_and_refuses_what_it_can
     import orbax.checkpoint as ocp
 
     from experiments.probes import log_std
+    from hnppo_jax import study as study_lib
 
     _, outs = runs
     got = log_std.main([str(outs["hnppo"]), "--after", "1"])
@@ -286,8 +287,8 @@ def test_log_std_probe_reads_the_std_each_task_generates_and_refuses_what_it_can
     got = log_std.main([str(outs["hnppo"]), "--after", "0"])
     assert np.array(got["per_seed"]).shape == (2, 1)
     agents = ocp.PyTreeCheckpointer().restore((outs["hnppo"] / "checkpoints" / "after_task_1").absolute())["agents"]
-    cfg = json.loads((outs["hnppo"] / "study.json").read_text())["config"]
-    record = np.asarray(agents["targets"])[:, 0, log_std.log_std_slice(cfg["hnppo"]["network"])].mean(-1)
+    config = study_lib.config_from_study(json.loads((outs["hnppo"] / "study.json").read_text()))
+    record = np.asarray(agents["targets"])[:, 0, log_std.log_std_slice(config.hnppo.network)].mean(-1)
     np.testing.assert_allclose(np.array(got["per_seed"])[:, 0], record, atol=1e-4)  # the probe rounds to 4 places
     assert "seed 1: task 0" in capsys.readouterr().out
     for argv, message in (([str(outs["ppo"])], "a ppo study"), ([str(outs["hnppo"]), "--after", "4"], "no checkpoint after task 4")):

@@ -19,18 +19,17 @@ import math
 from pathlib import Path
 
 
-def log_std_slice(network: dict) -> slice:
-    """Where the actor's log std sits in a flat generated vector (networks.target_shapes' order: the actor's
-    layers, its log std last, then a generated critic)."""
-    from hnppo_jax.networks import NetworkSpec, actor_shapes
+def log_std_slice(network) -> slice:
+    """Where the actor's log std sits in a flat generated vector of ``network`` (a networks.NetworkSpec), in
+    networks.target_shapes' order: the actor's layers, its log std last, then a generated critic."""
+    from hnppo_jax.networks import actor_shapes
 
-    spec = NetworkSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in network.items()})
-    end = sum(math.prod(s) for s in actor_shapes(spec).values())
-    return slice(end - spec.action_dim, end)
+    end = sum(math.prod(s) for s in actor_shapes(network).values())
+    return slice(end - network.action_dim, end)
 
 
 def read(run: Path, after: int | None = None) -> dict:
-    """``{"after": k, "per_seed": [[mean log std of the actor task t generates after task k, t <= k], ...],
+    """``{"after": k, "seeds": [the study's seeds], "per_seed": [[mean log std of the actor task t generates after task k, t <= k], ...],
     "base": [per seed mean of the base vector's log-std entries] or None}``. After task k the networks of
     tasks < k are held at their records by the penalty; task k's is where task k + 1's first attempt begins."""
     import jax
@@ -49,11 +48,11 @@ def read(run: Path, after: int | None = None) -> dict:
     if path is None:
         raise SystemExit(f"{run}: no checkpoint after task {after}; there are {', '.join(sorted(names))}")
     study = json.loads((run / "study.json").read_text())
-    cfg = study["config"]
-    if cfg["method"] not in ("hnppo", "hnppo-fc"):
-        raise SystemExit(f"{run}: a {cfg['method']} study; the probe reads an HN study's recorded networks")
-    where = log_std_slice(cfg["hnppo"]["network"])
-    spec = config_from_study(study).hnppo.hypernet_spec
+    config = config_from_study(study)
+    if config.method not in ("hnppo", "hnppo-fc"):
+        raise SystemExit(f"{run}: a {config.method} study; the probe reads an HN study's recorded networks")
+    where = log_std_slice(config.hnppo.network)
+    spec = config.hnppo.hypernet_spec
     agents = ocp.PyTreeCheckpointer().restore(path.absolute())["agents"]
     k = int(path.name.rsplit("_", 1)[1])
     per_seed = []
@@ -62,7 +61,7 @@ def read(run: Path, after: int | None = None) -> dict:
         out = np.asarray(hypernet_apply(theta, jnp.asarray(emb[:k + 1]), spec))[:, where]
         per_seed.append(out.mean(-1).round(4).tolist())
     base = agents["theta"].get("base")
-    return {"after": k, "per_seed": per_seed,
+    return {"after": k, "seeds": study.get("seeds", []), "per_seed": per_seed,
             "base": None if base is None else np.asarray(base)[:, where].mean(-1).round(4).tolist()}
 
 
@@ -72,7 +71,7 @@ def main(argv=None):
     p.add_argument("--after", type=int, default=None, help="the checkpoint after this task (default: the last)")
     args = p.parse_args(argv)
     got = read(args.run, args.after)
-    seeds = json.loads((args.run / "study.json").read_text()).get("seeds", [])
+    seeds = got["seeds"]
     print(f"{args.run}: mean log std of the actor each task generates, after task {got['after']}")
     for i, row in enumerate(got["per_seed"]):
         name = seeds[i] if i < len(seeds) else i
