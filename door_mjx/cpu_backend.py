@@ -123,6 +123,17 @@ class BatchedMujocoPhysics:
                 [self._worlds, np.full((self.ways, n - have, flat.shape[1]), np.nan, np.float32)], 1)
             self._last_used = np.concatenate([self._last_used, np.zeros((self.ways, n - have), np.int64)], 1)
         self._calls += 1
+        if self.ways == 1:
+            # One copy per slot (one device): no copy to choose, so the check is one comparison and the
+            # models are the cache's own list. Every policy step pays this path (docs/BENCHMARKS.md).
+            changed = np.flatnonzero(~np.all(self._worlds[0, :n] == flat, axis=1))
+            if changed.size:
+                models = self._models[0]
+                scene_lib.apply_worlds_mujoco([models[i] for i in changed], self._unpack_world(flat[changed]),
+                                              self.ids, self.physics)
+                self._worlds[0, changed] = flat[changed]
+                self.worlds_written += int(changed.size)
+            return self._models[0][:n]
         match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
         hit = match.any(0)
         way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
