@@ -210,4 +210,9 @@ def test_a_run_with_the_base_vector_gets_its_own_row_label():
     # and one with the task's own log std (H11)
     assert run_label({**run("hnppo-fc", **compact, own_log_std=True), "preset": "compact-base"}) == \
         "hnppo-fc+base+own-std"
+    # and one with another task start than its preset's (H12's drawn start on compact-base)
+    assert run_label({**run("hnppo-fc", **compact, task_start="drawn"), "preset": "compact-base"}) == \
+        "hnppo-fc+base (drawn start)"
+    assert run_label({**run("hnppo-fc", **compact, task_start="previous-embedding"), "preset": "compact-base"}) == \
+        "hnppo-fc+base"
     assert run_label({"method": "ppo", "config": {}}) == "ppo"

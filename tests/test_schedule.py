@@ -321,7 +321,8 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
 REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-beta05-heldout-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-ownstd-0-2-3s": ("--own-log-std",),
-                  "compact-fc-base-ownstd-heldout-0-2-3s": ("--own-log-std",)}
+                  "compact-fc-base-ownstd-heldout-0-2-3s": ("--own-log-std",),
+                  "compact-fc-base-drawn-0-2-3s": ("--task-start", "drawn", "--restart-source", "previous")}
 
 
 @pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
@@ -338,7 +339,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-beta05-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-beta05-heldout-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-ownstd-0-2-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-ownstd-heldout-0-2-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-ownstd-heldout-0-2-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-drawn-0-2-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
@@ -351,7 +353,10 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     run = Path(__file__).resolve().parent.parent / "docs" / "runs" / folder
     recorded = json.loads((run / "results.json").read_text())
     config = _config("--method", method, "--preset", preset, *REPLAYED_FLAGS.get(folder, ()))
-    assert config.protocol.name == ("adaptive" if preset == "cpu" else "adaptive-embedding")
+    flags = REPLAYED_FLAGS.get(folder, ())
+    # A protocol field set on the command line makes the protocol the report's "custom" one.
+    named_protocol = "adaptive" if preset == "cpu" else "adaptive-embedding"
+    assert config.protocol.name == ("custom" if "--restart-source" in flags else named_protocol)
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
