@@ -247,9 +247,22 @@ def test_same_numbers_names_the_keys_that_differ_and_refuses_an_unknown_commit(c
     assert same_numbers.compare({"a": 1, "b": [1, 2]}, {"a": 1, "b": [1, 2]}) == []
     assert same_numbers.compare({"a": 1, "b": [1, 2]}, {"a": 2, "b": [1, 2], "c": 0}) == ["a", "c"]
     assert same_numbers.after_over_before(200.0, 100.0) == 0.5 and same_numbers.after_over_before(None, 1.0) is None
-    with pytest.raises(SystemExit) as exc:
-        same_numbers.main(["--before", "no-such-revision-xyz"])
-    assert exc.value.code == 2 and "not a commit" in capsys.readouterr().err
+    # A config field only the working tree has (an option added since the commit) is listed, not a difference;
+    # a changed or dropped one is.
+    old = {"config": {"hnppo": {"beta": 5.0}}, "a": 1}
+    grown = {"config": {"hnppo": {"beta": 5.0, "own_log_std": False}}, "a": 1}
+    assert same_numbers.compare(old, grown) == []
+    assert same_numbers.config_changes(old["config"], grown["config"]) == ([], ["hnppo.own_log_std"])
+    assert same_numbers.compare(grown, old) == ["config"]
+    assert same_numbers.compare(old, {"config": {"hnppo": {"beta": 0.5}}, "a": 1}) == ["config"]
+    # Rounds alternate their order, so a drift over the session weighs on both sides.
+    assert [same_numbers.round_order(r) for r in range(3)] == [("before", "after"), ("after", "before"),
+                                                               ("before", "after")]
+    for argv, message in ((["--before", "no-such-revision-xyz"], "not a commit"),
+                          (["--before", "HEAD", "--rounds", "0"], "--rounds must be positive")):
+        with pytest.raises(SystemExit) as exc:
+            same_numbers.main(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_step_size_probe_measures_every_actor_layer_and_refuses_bad_input(runs, tmp_path, capsys):
