@@ -6,11 +6,17 @@ Results are reported on the held-out seeds; a figure on the tuning seeds says so
 
 TUNING_SEEDS = (1, 27182, 31415)
 HELD_OUT_SEEDS = (100, 200, 300)
+# A second held-out set, for a hypothesis that the first set's rows informed (docs/DECISIONS.md, "Tuning
+# and held-out seeds"); seed_group calls it held-out too.
+FRESH_SEEDS = (400, 500, 600)
 
 
 def seed_group(seeds) -> str:
-    """``tuning`` (all tuning seeds), ``held-out`` (none of them) or ``mixed``."""
+    """``tuning`` (all tuning seeds), ``held-out`` (none of them), ``fresh held-out`` (the second held-out
+    set's alone) or ``mixed``."""
     seeds = set(int(s) for s in seeds)
     if seeds <= set(TUNING_SEEDS):
         return "tuning"
+    if seeds <= set(FRESH_SEEDS):
+        return "fresh held-out"
     return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"

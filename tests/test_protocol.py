@@ -284,3 +284,15 @@ def test_report_tables_by_protocol_and_the_stored_network_row(tmp_path):
     assert "= +0.000 |" in row and "(119x)" in row  # the same numbers, 119 times the memory
     assert "![Learning curves" in text and "](../C.png)" in text and "](../C_R.png)" in text
     assert report.run_protocol(json.loads((RUNS / "hnppo-alternate-0-5-3s" / "results.json").read_text())) == "custom"
+
+
+def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():
+    """A report's columns are split by seed group, so a run on the second held-out set sits apart from one
+    on the first (docs/DECISIONS.md, "Tuning and held-out seeds")."""
+    from experiments.seeds import FRESH_SEEDS, HELD_OUT_SEEDS, TUNING_SEEDS, seed_group
+
+    assert seed_group(TUNING_SEEDS) == "tuning" and seed_group([1]) == "tuning"
+    assert seed_group(HELD_OUT_SEEDS) == "held-out" and seed_group(FRESH_SEEDS) == "fresh held-out"
+    assert seed_group([100, 400]) == "held-out"  # both held out, from two sets
+    assert seed_group([1, 100]) == "mixed"
+    assert not set(FRESH_SEEDS) & (set(TUNING_SEEDS) | set(HELD_OUT_SEEDS))
