@@ -79,9 +79,8 @@ def run_label(r: dict) -> str:
         preset = PRESETS.get(r.get("preset"))
         if preset is not None and preset.hnppo_beta is not None and hn["beta"] != preset.hnppo_beta:
             label += f" (beta {hn['beta']:g})"  # another penalty strength than its preset's (H10)
-        start = hn.get("task_start")
-        if preset is not None and preset.hnppo_task_start is not None and start and start != preset.hnppo_task_start:
-            label += f" ({start} start)"  # another task start than its preset's (H12)
+        if hn.get("task_start") == "drawn" and run_protocol(r) != "paper":
+            label += " (drawn start)"  # a new embedding at every task under restarts, not the previous one (H12)
     return label
 
 

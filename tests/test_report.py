@@ -210,9 +210,14 @@ def test_a_run_with_the_base_vector_gets_its_own_row_label():
     # and one with the task's own log std (H11)
     assert run_label({**run("hnppo-fc", **compact, own_log_std=True), "preset": "compact-base"}) == \
         "hnppo-fc+base+own-std"
-    # and one with another task start than its preset's (H12's drawn start on compact-base)
-    assert run_label({**run("hnppo-fc", **compact, task_start="drawn"), "preset": "compact-base"}) == \
+    # and one whose tasks start at a drawn embedding under restarts (H12); the compact preset's drawn start
+    # under the paper protocol is that preset's own row
+    def with_protocol(r, name):
+        return {**r, "config": {**r["config"], "protocol": {"name": name}}, "preset": "compact-base"}
+
+    assert run_label(with_protocol(run("hnppo-fc", **compact, task_start="drawn"), "custom")) == \
         "hnppo-fc+base (drawn start)"
-    assert run_label({**run("hnppo-fc", **compact, task_start="previous-embedding"), "preset": "compact-base"}) == \
+    assert run_label(with_protocol(run("hnppo-fc", **compact, task_start="previous-embedding"), "custom")) == \
         "hnppo-fc+base"
+    assert run_label(with_protocol(run("hnppo", chunk_size=256, task_start="drawn"), "paper")) == "hnppo"
     assert run_label({"method": "ppo", "config": {}}) == "ppo"
