@@ -126,23 +126,20 @@ class BatchedMujocoPhysics:
         if self.ways == 1:
             # One copy per slot (one device): no copy to choose, so the check is one comparison and the
             # models are the cache's own list. Every policy step pays this path (docs/BENCHMARKS.md).
-            changed = np.flatnonzero(~np.all(self._worlds[0, :n] == flat, axis=1))
-            if changed.size:
-                models = self._models[0]
-                scene_lib.apply_worlds_mujoco([models[i] for i in changed], self._unpack_world(flat[changed]),
-                                              self.ids, self.physics)
-                self._worlds[0, changed] = flat[changed]
-                self.worlds_written += int(changed.size)
-            return self._models[0][:n]
-        match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
-        hit = match.any(0)
-        way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
+            hit = np.all(self._worlds[0, :n] == flat, axis=1)
+            way = np.zeros(n, np.intp)
+        else:
+            match = np.all(self._worlds[:, :n] == flat[None], axis=2)  # [ways, n]
+            hit = match.any(0)
+            way = np.where(hit, np.argmax(match, 0), np.argmin(self._last_used[:, :n], 0))
         changed = np.flatnonzero(~hit)
         if changed.size:
             scene_lib.apply_worlds_mujoco([self._models[way[i]][i] for i in changed],
                                           self._unpack_world(flat[changed]), self.ids, self.physics)
             self._worlds[way[changed], changed] = flat[changed]
             self.worlds_written += int(changed.size)
+        if self.ways == 1:
+            return self._models[0][:n]
         self._last_used[way, np.arange(n)] = self._calls
         return [self._models[w][i] for i, w in enumerate(way)]
 

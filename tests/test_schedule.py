@@ -356,8 +356,8 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
 
     run = Path(__file__).resolve().parent.parent / "docs" / "runs" / folder
     recorded = json.loads((run / "results.json").read_text())
-    config = _config("--method", method, "--preset", preset, *REPLAYED_FLAGS.get(folder, ()))
     flags = REPLAYED_FLAGS.get(folder, ())
+    config = _config("--method", method, "--preset", preset, *flags)
     # A protocol field set on the command line makes the protocol the report's "custom" one.
     named_protocol = "adaptive" if preset == "cpu" else "adaptive-embedding"
     assert config.protocol.name == ("custom" if "--restart-source" in flags else named_protocol)
