@@ -130,9 +130,10 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
     finally:
         for e in envs.values():
             del e._cpu._sync_worlds
-    ms = {k: statistics.median(v) / steps * 1e3 for k, v in times.items()}
+    # Ratios are taken from the rounded figures the bench prints, so a reader recomputes them exactly.
+    ms = {k: round(statistics.median(v) / steps * 1e3, 4) for k, v in times.items()}
     return {"batch": batch, "steps": steps, "repeats": repeats, "threads": threads,
-            "ms_per_step": {k: round(v, 4) for k, v in ms.items()},
+            "ms_per_step": ms,
             "worlds_written_per_call": {k: statistics.median(v) for k, v in written.items()},
             "world_sync_ms_per_step": {k: round(statistics.median(v) / steps * 1e3, 4) for k, v in synced.items()},
             "auto_reset_over_env_step": round(ms["auto_reset"] / ms["env_step"], 3),
