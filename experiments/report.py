@@ -81,6 +81,8 @@ def run_label(r: dict) -> str:
             label += f" (beta {hn['beta']:g})"  # another penalty strength than its preset's (H10)
         if hn.get("task_start") == "drawn" and run_protocol(r) != "paper":
             label += " (drawn start)"  # a new embedding at every task under restarts, not the previous one (H12)
+        elif hn.get("task_start") == "embedding-gated":
+            label += " (gated start)"  # the previous embedding where it transfers, else a drawn one (H13)
     return label
 
 

@@ -38,7 +38,7 @@ from pathlib import Path
 
 
 from experiments.presets import PRESETS
-from hnppo_jax.hnppo import CRITIC_STARTS, TASK_STARTS
+from hnppo_jax.hnppo import CRITIC_STARTS, GATED_STARTS, TASK_STARTS
 from hnppo_jax.hypernet import HNET_INITS
 from hnppo_jax.protocol import PROTOCOLS
 
@@ -199,7 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "with the actor's output layer at PPO's init (previous-output-reset), the previous actor shrunk "
                         "toward a fresh init by --start-keep (previous-shrink-perturb), or, per seed, previous "
                         "when that network already opens the new door on training worlds, else the output reset "
-                        "(transfer-gated)")
+                        "(transfer-gated); for a hypernetwork that starts by its embedding: the previous task's "
+                        "embedding (previous-embedding), or per seed that one when the previous network opens "
+                        "the new door, else a drawn one (embedding-gated)")
     g.add_argument("--critic-start", choices=CRITIC_STARTS, default=None,
                    help="hnppo: the generated critic's start at a new task, previous or reset: the same as "
                         "--no-critic-reset / --critic-reset")
@@ -207,7 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="previous-shrink-perturb start (--task-start or --restart-start): the previous actor's "
                         "share, the rest a fresh PPO init draw (default 0.5; HNPPOConfig.start_keep)")
     g.add_argument("--transfer-threshold", type=float, default=None,
-                   help="transfer-gated start: the previous network's success on the new task (fresh training "
+                   help="gated starts (transfer-gated, embedding-gated): the previous network's success on the "
+                        "new task (fresh training "
                         "worlds) at or above which it is kept (default 0.5)")
     g.add_argument("--chunk-size", type=int, default=None,
                    help="HN-PPO: a chunked hypernetwork emitting this many target numbers per chunk (0: one output "
@@ -371,8 +374,9 @@ def build_config(args, parser):
             base_vector=pick(args.base_vector, hn_default.base_vector),
             own_log_std=pick(args.own_log_std, hn_default.own_log_std),
             **({} if args.hypernet_hidden is None else {"hypernet_hidden": args.hypernet_hidden}))
-        if args.transfer_threshold is not None and hn.task_start != "transfer-gated":
-            parser.error(f"--transfer-threshold applies to --task-start transfer-gated, not {hn.task_start!r}")
+        if args.transfer_threshold is not None and hn.task_start not in GATED_STARTS:
+            parser.error(f"--transfer-threshold applies to a gated --task-start ({', '.join(GATED_STARTS)}), "
+                         f"not {hn.task_start!r}")
         if args.start_keep is not None and "previous-shrink-perturb" not in (hn.task_start, protocol.restart_start):
             parser.error("--start-keep applies to the previous-shrink-perturb start (--task-start or "
                          f"--restart-start), not {hn.task_start!r}")

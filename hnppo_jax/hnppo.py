@@ -43,10 +43,14 @@ HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss=
 
 UPDATE_RULES = ("paper", "output")
 TASK_STARTS = ("drawn", "previous", "previous-output-reset", "previous-shrink-perturb", "transfer-gated",
-               "previous-embedding")
+               "previous-embedding", "embedding-gated")
 # The starts that only choose the new task's embedding (theta unchanged), so that any hypernetwork can take
 # them, a chunked one included; the others solve the output layer for the new task.
-EMBEDDING_STARTS = ("drawn", "previous-embedding")
+EMBEDDING_STARTS = ("drawn", "previous-embedding", "embedding-gated")
+# The starts that read the previous network's measured success on the new task (train.make_agent measures it).
+GATED_STARTS = ("transfer-gated", "embedding-gated")
+# The starts that copy an earlier task's embedding, which only the paper rule trains apart.
+COPIED_EMBEDDING_STARTS = ("previous-embedding", "embedding-gated")
 CRITIC_STARTS = ("previous", "reset")
 
 
@@ -93,7 +97,10 @@ class HNPPOConfig:
     ``previous-embedding``: the new task's embedding is a copy of the previous task's, theta unchanged, so
     the new task generates exactly the previous task's network; unlike ``previous`` it solves nothing, so a
     chunked hypernetwork can take it, and it needs the paper rule (the embeddings train apart; the output
-    rule keeps them fixed, and two tasks on one embedding cannot be held apart).
+    rule keeps them fixed, and two tasks on one embedding cannot be held apart). ``embedding-gated``: per
+    seed, ``previous-embedding`` when the previous network already does the new task (measured as for
+    ``transfer-gated``), else ``drawn``: the gate of ``transfer-gated`` for a hypernetwork that starts a task
+    by its embedding alone (docs/DECISIONS.md, H13).
     Why each start: docs/DECISIONS.md, "Task starts".
 
     ``critic_start`` (the generated critic at a new task, with a task start other than ``drawn``):
@@ -206,8 +213,8 @@ class HNPPOConfig:
         if spec.chunked and self.task_start not in EMBEDDING_STARTS:
             raise ValueError(f"HNPPOConfig: a chunked hypernetwork starts a task at an embedding ({EMBEDDING_STARTS}; "
                              f"the other starts solve the output layer for one task), not {self.task_start!r}")
-        if self.task_start == "previous-embedding" and self.update_rule != "paper":
-            raise ValueError("HNPPOConfig: task_start='previous-embedding' gives the new task the previous task's "
+        if self.task_start in COPIED_EMBEDDING_STARTS and self.update_rule != "paper":
+            raise ValueError(f"HNPPOConfig: task_start={self.task_start!r} gives the new task the previous task's "
                              "embedding; the output rule never trains embeddings, so the two would stay one: "
                              "use update_rule='paper'")
 
@@ -232,7 +239,7 @@ class HNPPOState:
     embedding_opt_state: Any           # Adam state of the current embedding row only
     critic_opt_state: Any
     skipped_steps: jax.Array           # int32, non-finite steps skipped since init
-    # task_start="transfer-gated": the previous network's success on this task at its start (-1: none
+    # a gated task start (GATED_STARTS): the previous network's success on this task at its start (-1: none
     # measured); None otherwise, so that the other starts' states (and checkpoints) keep their structure.
     start_transfer: jax.Array | None = None
     # own_log_std: the current task's log std and its Adam state; None otherwise (the same structure rule).
@@ -323,7 +330,7 @@ def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
         embedding_opt_state=opts.embedding.init(embeddings[0]),
         critic_opt_state=None if critic is None else opts.critic.init(critic),
         skipped_steps=jnp.zeros((), jnp.int32),
-        start_transfer=jnp.full((), -1.0, jnp.float32) if config.task_start == "transfer-gated" else None,
+        start_transfer=jnp.full((), -1.0, jnp.float32) if config.task_start in GATED_STARTS else None,
         **_fresh_log_std(opts, config))
 
 
@@ -339,20 +346,22 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
 
     Draws that task's embedding N(0, 1) unless the slot already holds one (e.g. revisiting a task), records
     the targets h(e_t, theta) for every t < task_id, restarts all optimizer states and re-initializes the
-    fresh critic (orthogonal, gain sqrt(2)). ``transfer`` (``task_start="transfer-gated"`` only, required
-    there): the previous task's network's success on this task (traced scalar); at least
-    ``config.transfer_threshold`` keeps that network, below it resets its output layer. ``source`` (a task
+    fresh critic (orthogonal, gain sqrt(2)). ``transfer`` (a gated start only, required there): the
+    previous task's network's success on this task (traced scalar); at least ``config.transfer_threshold``
+    keeps that network (``embedding-gated``: its embedding), below it resets its output layer
+    (``embedding-gated``: draws the embedding). ``source`` (a task
     start other than ``drawn``; None: ``task_id - 1``): the earlier task whose recorded network the new task
     starts from (the protocol's ``restart_source``, :mod:`hnppo_jax.protocol`).
     """
     if isinstance(task_id, int) and not 0 <= task_id < config.max_tasks:
         raise ValueError(f"start_task: task_id must be in [0, {config.max_tasks}), got {task_id}")
-    gated = config.task_start == "transfer-gated"
+    gated = config.task_start in GATED_STARTS
     if gated and transfer is None:
-        raise ValueError("start_task: task_start='transfer-gated' needs the measured transfer "
+        raise ValueError(f"start_task: task_start={config.task_start!r} needs the measured transfer "
                          "(train.make_agent measures it)")
     if not gated and transfer is not None:
-        raise ValueError(f"start_task: transfer applies only to task_start='transfer-gated', not {config.task_start!r}")
+        raise ValueError(f"start_task: transfer applies only to a gated task start {GATED_STARTS}, "
+                         f"not {config.task_start!r}")
     if source is not None and config.task_start == "drawn":
         raise ValueError("start_task: source is the earlier network a start begins at; 'drawn' begins at none")
     if isinstance(source, int) and isinstance(task_id, int) and task_id > 0 and not 0 <= source < task_id:
@@ -362,8 +371,13 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     task_id = jnp.asarray(task_id, jnp.int32)
     emb_key, critic_key = jax.random.split(key)
     drawn = jax.random.normal(emb_key, (config.embedding_dim,), jnp.float32)
-    if config.task_start == "previous-embedding":
-        drawn = jnp.where(task_id > 0, state.embeddings[_source_slot(task_id, source)], drawn)
+    if gated:
+        transfer = jnp.where(task_id > 0, jnp.asarray(transfer, jnp.float32), -1.0)
+        kept = transfer >= config.transfer_threshold
+    if config.task_start in COPIED_EMBEDDING_STARTS:
+        # The draw above is made either way, so that where the gate draws the start equals 'drawn''s.
+        copy = task_id > 0 if config.task_start == "previous-embedding" else kept
+        drawn = jnp.where(copy, state.embeddings[_source_slot(task_id, source)], drawn)
     row = jnp.where(state.embedding_initialized[task_id], state.embeddings[task_id], drawn)
     embeddings = state.embeddings.at[task_id].set(row)
     targets, mask = record_targets(state.theta, embeddings, task_id, spec)
@@ -377,8 +391,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         theta = jax.tree_util.tree_map(lambda new, old: jnp.where(first, new, old), solved, theta)
     if config.task_start not in EMBEDDING_STARTS:
         if gated:
-            transfer = jnp.where(task_id > 0, jnp.asarray(transfer, jnp.float32), -1.0)
-            reset_output = transfer < config.transfer_threshold
+            reset_output = ~kept
         else:
             reset_output = config.task_start == "previous-output-reset"
         theta = _start_at_previous(theta, embeddings, targets, task_id, config,

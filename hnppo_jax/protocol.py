@@ -133,12 +133,18 @@ class TaskProtocol:
                              "picks an embedding (choose another task start, e.g. previous, or another protocol)")
         carried = method in FINETUNE_METHODS
         if self.restart_start is not None:
-            from hnppo_jax.hnppo import TASK_STARTS
+            from hnppo_jax.hnppo import GATED_STARTS, TASK_STARTS
 
             allowed = CARRIED_STARTS if carried else TASK_STARTS
             if self.restart_start not in allowed:
                 raise ValueError(f"protocol {self.name!r}: {method} cannot take restart_start="
                                  f"{self.restart_start!r}; choose one of {allowed}")
+            # A gated start records its measured transfer in the agent's state, which only a study whose own
+            # task start is gated carries.
+            if self.restart_start in GATED_STARTS and task_start not in GATED_STARTS:
+                raise ValueError(f"protocol {self.name!r}: restart_start={self.restart_start!r} measures the "
+                                 f"previous network's transfer, which only a gated task start records; "
+                                 f"{method}'s task start is {task_start!r}")
         # 'earlier' begins every restart with the restart start at an earlier network; 'reset-then-earlier'
         # only its later ones, with the task start (checked below), so its first may be a drawn network.
         if self.restart_source == "earlier" and self.restart_task_start(task_start) == "drawn":

@@ -310,7 +310,8 @@ def build_results(record: dict, config, tasks, seeds, progress: dict) -> dict:
         "nonfinite_updates": progress["nonfinite_updates"],
         "nonfinite_resets": progress["nonfinite_resets"],
         "nonfinite_rollbacks": progress["nonfinite_rollbacks"],
-        # transfer-gated starts: per task, each seed's previous-network success at the start (None: not gated)
+        # gated starts (hnppo.GATED_STARTS): per task, each seed's previous-network success at the start
+        # (None: not gated)
         "start_transfer": progress.get("start_transfer", [None] * len(progress["rows"])),
         # stall restarts (TaskProtocol.restart_every): per task, per seed, the chunks after which it began again
         "restarts": progress.get("restarts", [[[] for _ in seeds] for _ in progress["rows"]]),
@@ -609,8 +610,10 @@ class _Study:
         transfer = None if transfer is None or pos == 0 else to_host(transfer).tolist()
         if transfer is not None:
             kept = [t >= config.hnppo.transfer_threshold for t in transfer]
+            ways = (("previous embedding", "drawn") if config.hnppo.task_start == "embedding-gated"
+                    else ("kept", "output reset"))
             log(f"[{label}] task {task} start: the previous network's success on it {np.round(transfer, 3).tolist()} "
-                f"(training worlds) -> {['kept' if k else 'output reset' for k in kept]}")
+                f"(training worlds) -> {[ways[0] if k else ways[1] for k in kept]}")
         curve = {"position": pos, "task": task, "env_steps": [], "success": [[] for _ in seeds],
                  "door_angle": [[] for _ in seeds], "distance": [[] for _ in seeds],
                  "train_success": [[] for _ in seeds], "reward": [[] for _ in seeds]}

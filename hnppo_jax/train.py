@@ -38,7 +38,8 @@ from flax import struct
 from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig, EnvState
 from door_mjx.tasks import NUM_TASKS
 from hnppo_jax import evaluate as evaluate_lib
-from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_head_session, make_update_step, start_task, task_params
+from hnppo_jax.hnppo import (GATED_STARTS, HNPPOConfig, hnppo_init, make_head_session, make_update_step, start_task,
+                             task_params)
 from hnppo_jax.networks import actor_apply, critic_apply, gaussian_log_prob, gaussian_sample
 from hnppo_jax.ppo import (PPOBatch, RewardNormalizerState, compute_gae, normalize_advantages,
                            reward_normalizer_init, reward_normalizer_update)
@@ -122,9 +123,9 @@ class TrainConfig:
             raise ValueError(f"reward_clip must be > 0, got {self.reward_clip}")
         if self.is_hn and self.hnppo.max_tasks < NUM_TASKS:
             raise ValueError(f"hnppo.max_tasks must be >= {NUM_TASKS}")
-        if self.method == "hnppo-fresh" and self.hnppo.task_start == "transfer-gated":
+        if self.method == "hnppo-fresh" and self.hnppo.task_start in GATED_STARTS:
             raise ValueError("hnppo-fresh starts a new agent at every task: there is no previous network for "
-                             "task_start='transfer-gated' to keep")
+                             f"task_start={self.hnppo.task_start!r} to keep")
         if self.method == "hnppo-fresh" and self.hnppo.critic_start == "reset":
             raise ValueError("hnppo-fresh starts a new agent (and critic) at every task: critic_start='reset' "
                              "has nothing to reset")
@@ -214,13 +215,13 @@ class Agent(NamedTuple):
 
 
 def make_agent(config: TrainConfig, env: DoorEnv | None = None, start: str | None = None) -> Agent:
-    """``env`` is used (built from ``config.env`` when None) only by the transfer-gated HN-PPO start.
+    """``env`` is used (built from ``config.env`` when None) only by HN-PPO's gated starts (GATED_STARTS).
     ``start`` (fine-tuning methods; None: ``previous``): the task start ``begin`` makes, one of
     :data:`hnppo_jax.protocol.CARRIED_STARTS` (HN-PPO's comes from ``config.hnppo.task_start``)."""
     method = config.method
     if config.is_hn:
         hc = config.hnppo
-        gated = hc.task_start == "transfer-gated"  # TrainConfig refuses it for hnppo-fresh
+        gated = hc.task_start in GATED_STARTS  # TrainConfig refuses them for hnppo-fresh
 
         @functools.cache  # built at the first trace of a gated begin: the other pieces need no env
         def transfer_success():

@@ -296,3 +296,41 @@ def test_an_own_log_std_is_refused_where_the_step_is_solved(capsys):
         with pytest.raises(SystemExit):
             run_cl.build_config(parser.parse_args([*argv, *base]), parser)
         assert message in capsys.readouterr().err
+
+
+def test_the_gated_embedding_start_copies_where_the_previous_network_transfers_and_draws_elsewhere():
+    """task_start='embedding-gated' (H13): at or above the threshold the new task takes the previous (or the
+    source) task's embedding, below it exactly the embedding 'drawn' draws with the same key; the first task
+    draws whatever it is passed; the measured transfer is recorded, and it is required."""
+    from hnppo_jax import protocol as protocol_lib
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, start_task
+
+    cfg = HNPPOConfig(task_start="embedding-gated", transfer_threshold=0.9, hypernet_hidden=(64, 64), chunk_size=256)
+    drawn_cfg = dataclasses.replace(cfg, task_start="drawn")
+    s0 = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg, transfer=1.0)
+    d0 = start_task(hnppo_init(jax.random.PRNGKey(0), drawn_cfg), 0, jax.random.PRNGKey(1), drawn_cfg)
+    np.testing.assert_array_equal(s0.embeddings[0], d0.embeddings[0])
+    assert float(s0.start_transfer) == -1.0 and d0.start_transfer is None
+    s0 = s0.replace(embeddings=s0.embeddings.at[0].add(0.5))
+    kept = start_task(s0, 1, jax.random.PRNGKey(2), cfg, transfer=0.9)
+    np.testing.assert_array_equal(kept.embeddings[1], s0.embeddings[0])
+    assert float(kept.start_transfer) == pytest.approx(0.9)
+    drew = start_task(s0, 1, jax.random.PRNGKey(2), cfg, transfer=0.89)
+    as_drawn = start_task(s0.replace(start_transfer=None), 1, jax.random.PRNGKey(2), drawn_cfg)
+    np.testing.assert_array_equal(drew.embeddings[1], as_drawn.embeddings[1])
+    assert not np.allclose(drew.embeddings[1], s0.embeddings[0])
+    s1 = kept.replace(embeddings=kept.embeddings.at[1].add(-1.0))
+    np.testing.assert_array_equal(start_task(s1, 2, jax.random.PRNGKey(3), cfg, transfer=1.0, source=0).embeddings[2],
+                                  s1.embeddings[0])
+    with pytest.raises(ValueError, match="needs the measured transfer"):
+        start_task(s0, 1, jax.random.PRNGKey(2), cfg)
+    with pytest.raises(ValueError, match="use update_rule='paper'"):
+        HNPPOConfig(task_start="embedding-gated", update_rule="output", hnet_init="bias")
+    with pytest.raises(ValueError, match="needs a task start that writes"):
+        dataclasses.replace(cfg, critic_start="reset")
+    # a restart cannot begin with a gated start the study's own task start does not record
+    with pytest.raises(ValueError, match="only a gated task start records"):
+        dataclasses.replace(protocol_lib.ADAPTIVE_EMBEDDING, restart_start="embedding-gated").check_method(
+            "hnppo-fc", "previous-embedding")
+    dataclasses.replace(protocol_lib.ADAPTIVE_EMBEDDING, restart_source="previous").check_method(
+        "hnppo-fc", "embedding-gated")

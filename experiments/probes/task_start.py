@@ -84,6 +84,7 @@ def main(argv=None):
     import numpy as np
 
     from hnppo_jax import study as study_lib
+    from hnppo_jax.hnppo import GATED_STARTS
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     # The study's own config, rebuilt from its recorded fields, with the task start replaced; without its
@@ -112,8 +113,8 @@ def main(argv=None):
     chunk = study_lib.chunk_program(config.program_key())
     reset_envs = study_lib.reset_program(config.env, config.num_envs)
     evaluate = study_lib.eval_program(config.env, config.eval_worlds, config.eval_seed)
-    # Restore into the study's own state structure; only the transfer-gated start carries start_transfer.
-    gated, was_gated = (c.hnppo.task_start == "transfer-gated" for c in (config, study_config))
+    # Restore into the study's own state structure; only the gated starts carry start_transfer.
+    gated, was_gated = (c.hnppo.task_start in GATED_STARTS for c in (config, study_config))
     own = progs if gated == was_gated else study_lib.agent_programs(study_config)
     agents = own["init"](seeds_arr)
     agents, _, _ = study_lib.load_checkpoint(ck, agents, own["actor"](agents, 0))
