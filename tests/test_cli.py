@@ -32,7 +32,15 @@ def test_transfer_gate_refuses_bad_settings(capsys):
     assert exc.value.code == 2 and "no previous network" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         run_cl.main(["--method", "hnppo", "--out", "x", *SMOKE, "--transfer-threshold", "0.3"])
-    assert exc.value.code == 2 and "--task-start transfer-gated" in capsys.readouterr().err
+    assert exc.value.code == 2 and "a gated --task-start (transfer-gated, embedding-gated)" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        run_cl.main(["--method", "hnppo-fresh", "--out", "x", *SMOKE, "--task-start", "embedding-gated"])
+    assert exc.value.code == 2 and "no previous network for task_start='embedding-gated'" in capsys.readouterr().err
+    # H13's flags: the gated embedding start takes the threshold; its restarts stay drawn
+    cfg = _config("--method", "hnppo-fc", "--preset", "compact-base", "--task-start", "embedding-gated",
+                  "--transfer-threshold", "0.9", "--restart-source", "previous")
+    assert (cfg.hnppo.task_start, cfg.hnppo.transfer_threshold, cfg.protocol.restart_start,
+            cfg.protocol.restart_source) == ("embedding-gated", 0.9, "drawn", "previous")
     with pytest.raises(SystemExit) as exc:
         run_cl.main(["--method", "hnppo", "--out", "x", *SMOKE, "--task-start", "transfer-gated",
                      "--transfer-threshold", "2"])

@@ -220,4 +220,7 @@ def test_a_run_with_the_base_vector_gets_its_own_row_label():
     assert run_label(with_protocol(run("hnppo-fc", **compact, task_start="previous-embedding"), "custom")) == \
         "hnppo-fc+base"
     assert run_label(with_protocol(run("hnppo", chunk_size=256, task_start="drawn"), "paper")) == "hnppo"
+    # and one whose tasks start at the previous embedding only where it transfers (H13)
+    assert run_label(with_protocol(run("hnppo-fc", **compact, task_start="embedding-gated"), "custom")) == \
+        "hnppo-fc+base (gated start)"
     assert run_label({"method": "ppo", "config": {}}) == "ppo"
