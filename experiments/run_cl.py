@@ -210,8 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "share, the rest a fresh PPO init draw (default 0.5; HNPPOConfig.start_keep)")
     g.add_argument("--transfer-threshold", type=float, default=None,
                    help="gated starts (transfer-gated, embedding-gated): the previous network's success on the "
-                        "new task (fresh training "
-                        "worlds) at or above which it is kept (default 0.5)")
+                        "new task (fresh training worlds) at or above which it is kept (default 0.5)")
     g.add_argument("--chunk-size", type=int, default=None,
                    help="HN-PPO: a chunked hypernetwork emitting this many target numbers per chunk (0: one output "
                         "layer for all, the reference; chunked takes the paper rule, the torch init and the drawn "
