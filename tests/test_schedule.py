@@ -326,7 +326,9 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-drawn-heldout-0-5-3s": ("--task-start", "drawn", "--restart-source", "previous"),
                   "compact-fc-base-drawn-fresh-0-2-3s": ("--task-start", "drawn", "--restart-source", "previous"),
                   "compact-fc-base-gated-0-2-3s": ("--task-start", "embedding-gated", "--transfer-threshold", "0.9",
-                                                   "--restart-source", "previous")}
+                                                   "--restart-source", "previous"),
+                  "compact-fc-base-gated-heldout-0-5-3s": ("--task-start", "embedding-gated", "--transfer-threshold",
+                                                           "0.9", "--restart-source", "previous")}
 
 
 @pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
@@ -347,7 +349,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-drawn-0-2-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-drawn-heldout-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-drawn-fresh-0-2-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-gated-0-2-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-gated-0-2-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-gated-heldout-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
