@@ -104,8 +104,8 @@ def make_train_world_success(env: DoorEnv, n_worlds: int, policy: Callable = gau
     index, worlds and reset noise from ``key``).
 
     What a trainer may look at before it trains a task (the held-out worlds of :func:`make_evaluate` stay
-    for the reported numbers): the transfer-gated task start uses it to ask whether the previous task's
-    network already opens the new door.
+    for the reported numbers): the gated task starts (``transfer-gated``, ``embedding-gated``) use it to
+    ask whether the previous task's network already opens the new door.
     """
     if isinstance(n_worlds, bool) or not isinstance(n_worlds, int) or n_worlds < 1:
         raise ValueError(f"n_worlds must be a positive int, got {n_worlds!r}")
