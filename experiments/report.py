@@ -395,6 +395,55 @@ def protocol_tables(runs: list[dict]) -> list[str]:
     return lines
 
 
+def pooled_held_out(runs: list[dict]) -> list[dict]:
+    """Runs of one configuration on several held-out seed sets, pooled: where two or more six-task runs
+    share method, preset, config and protocol, use no tuning seed and have disjoint seeds, their per-seed
+    readings are one sample. A hypothesis chosen on one held-out set is then read on every set together
+    (docs/DECISIONS.md, "H12 replicated"), not on the set that happened to look best. Returns, per pooled
+    group, ``{"label", "protocol", "folders", "seeds", "accuracy", "remembering"}`` (interval estimates)."""
+    from experiments.seeds import TUNING_SEEDS
+    from hnppo_jax.metrics import interval_estimates
+
+    def key(r):
+        return (r["label"], r["method"], r.get("preset"), run_protocol(r),
+                json.dumps(r.get("config") or {}, sort_keys=True))
+
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        if len(r["tasks"]) == 6 and not set(r["seeds"]) & set(TUNING_SEEDS):
+            groups.setdefault(key(r), []).append(r)
+    pooled = []
+    for (label, _, _, protocol, _), members in groups.items():
+        seeds = [s for r in members for s in r["seeds"]]
+        if len(members) < 2 or len(set(seeds)) != len(seeds):
+            continue  # one set, or overlapping sets (a rerun, not a second sample)
+        per_seed = [d for r in members for d in r["metrics"]["per_seed"]]
+        pooled.append({"label": label, "protocol": protocol, "folders": [r["folder"] for r in members],
+                       "seeds": seeds,
+                       "accuracy": interval_estimates([d["accuracy"] for d in per_seed]),
+                       "remembering": interval_estimates([d["remembering"] for d in per_seed])})
+    return pooled
+
+
+def pooled_table(runs: list[dict]) -> list[str]:
+    """The pooled rows of :func:`pooled_held_out` as a table (nothing where no configuration ran on two
+    held-out sets)."""
+    pooled = pooled_held_out(runs)
+    if not pooled:
+        return []
+    lines = ["", "## One configuration on every held-out seed set, pooled", "",
+             "Runs of the same configuration (method, preset, config, protocol) on disjoint held-out seed sets, "
+             "read as one sample of their seeds together.", "",
+             "| method | protocol | runs | seeds | A: IQM [95% CI] | A: mean +- SEM | REM: IQM [95% CI] | "
+             "REM: mean +- SEM |", "|---|---|---|---|---|---|---|---|"]
+    for p in pooled:
+        a, rem = p["accuracy"], p["remembering"]
+        lines.append(f"| {p['label']} | {p['protocol']} | {', '.join(f'`{f}`' for f in p['folders'])} | "
+                     f"{','.join(map(str, p['seeds']))} | {_iqm_cell(a)} | {a['mean']:.3f} +- {a['sem']:.3f} | "
+                     f"{_iqm_cell(rem)} | {rem['mean']:.3f} +- {rem['sem']:.3f} |")
+    return lines
+
+
 def hypernetwork_over_storage(runs: list[dict], level: float = 0.9) -> list[str]:
     """What each HN method adds over the stored-network reference (ppo-stored) run under the same protocol
     on the same seeds: A, REM, policy steps to ``level`` per task (mean over the seeds that reached it) and
@@ -457,6 +506,7 @@ def render(runs: list[dict], title: str = "Results", notes: str | None = None, c
                      f"{','.join(map(str, r['seeds']))} ({seed_group(r['seeds'])}) | {r.get('preset', '')} | "
                      f"{optimizer_summary(r)} | {r['env_steps']:,} | {r['wall_time_s'] / 60:.1f} min |")
     lines += protocol_tables(runs)
+    lines += pooled_table(runs)
     lines += hypernetwork_over_storage(runs)
     for caption, path in images or []:
         lines += ["", f"![{caption}]({path})"]

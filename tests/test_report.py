@@ -224,3 +224,32 @@ def test_a_run_with_the_base_vector_gets_its_own_row_label():
     assert run_label(with_protocol(run("hnppo-fc", **compact, task_start="embedding-gated"), "custom")) == \
         "hnppo-fc+base (gated start)"
     assert run_label({"method": "ppo", "config": {}}) == "ppo"
+
+
+def test_held_out_sets_of_one_configuration_are_pooled_and_nothing_else_is():
+    """A configuration run on both held-out seed sets is read on their seeds together; a rerun on the same
+    seeds, a tuning-seed run, another config or a shorter study stays out of the pooled row."""
+    from experiments.report import pooled_held_out, pooled_table
+    from hnppo_jax.metrics import interval_estimates
+
+    def run(folder, seeds, acc, beta=5.0, tasks=range(6)):
+        return {"label": "hnppo-fc+base", "method": "hnppo-fc", "preset": "compact-base", "folder": folder,
+                "config": {"hnppo": {"beta": beta}, "protocol": {"name": "custom"}}, "tasks": list(tasks),
+                "seeds": list(seeds),
+                "metrics": {"per_seed": [{"accuracy": a, "remembering": 1.0 - a / 10} for a in acc]}}
+
+    first = run("a", (100, 200, 300), (0.95, 0.53, 0.95))
+    second = run("b", (400, 500, 600), (0.9, 0.7, 0.99))
+    [p] = pooled_held_out([first, second])
+    assert p["seeds"] == [100, 200, 300, 400, 500, 600] and p["folders"] == ["a", "b"]
+    assert p["accuracy"] == interval_estimates([0.95, 0.53, 0.95, 0.9, 0.7, 0.99])
+    assert p["accuracy"]["n"] == 6 and p["protocol"] == "custom"
+    table = "\n".join(pooled_table([first, second]))
+    assert "100,200,300,400,500,600" in table and f"{p['accuracy']['iqm']:.3f}" in table
+    # nothing to pool
+    assert pooled_held_out([first]) == []
+    assert pooled_held_out([first, run("c", (100, 200, 300), (1, 1, 1))]) == []  # the same seeds again
+    assert pooled_held_out([first, run("d", (1, 27182, 31415), (1, 1, 1))]) == []  # tuning seeds
+    assert pooled_held_out([first, run("e", (400, 500, 600), (1, 1, 1), beta=0.5)]) == []  # another config
+    assert pooled_held_out([first, run("f", (400, 500, 600), (1, 1, 1), tasks=range(3))]) == []
+    assert pooled_table([first]) == []
