@@ -69,3 +69,25 @@ def test_early_check_counts_the_finds_it_would_cut_and_the_stalls_it_would_resta
         with pytest.raises(SystemExit):
             discovery.main([str(run), *(bad if bad else ["--check-at", "3"])])
         assert message in capsys.readouterr().err
+
+
+def test_doors_opened_counts_seeds_per_task_and_per_door_kind(tmp_path, capsys):
+    """A door counts as opened where R[t][t] reaches the level; the kinds follow the task table (tasks 0-1
+    pull bars, 2-3 lever pulls, 4-5 lever pushes); a level outside (0, 1] is refused before anything runs."""
+    from experiments.probes import doors_opened
+
+    assert [doors_opened.door_kind(t) for t in range(6)] == ["pull bar"] * 2 + ["lever pull"] * 2 + ["lever push"] * 2
+    eye = [[1.0 if i == j else 0.0 for j in range(6)] for i in range(6)]
+    half = [[0.49 if i == j and i >= 4 else v for j, v in enumerate(row)] for i, row in enumerate(eye)]
+    r = {"method": "hnppo-fc", "tasks": list(range(6)), "seeds": [100, 200], "wall_time_s": 1.0, "env_steps": 1,
+         "accuracy_matrix": [eye, half]}
+    assert doors_opened.opened(r) == {0: 2, 1: 2, 2: 2, 3: 2, 4: 1, 5: 1}
+    assert doors_opened.opened(r, level=0.4) == {t: 2 for t in range(6)}
+    assert doors_opened.by_kind([r, r]) == {"pull bar": (8, 8), "lever pull": (8, 8), "lever push": (4, 8)}
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "results.json").write_text(json.dumps(r))
+    assert doors_opened.main([str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "task 4 1/2" in out and "lever push: 2 of 4 (50%)" in out
+    with pytest.raises(SystemExit):
+        doors_opened.main([str(tmp_path / "run"), "--level", "0"])
