@@ -50,6 +50,7 @@ def load_run(folder: Path) -> dict:
         if key not in r:
             raise SystemExit(f"report: {path} has no {key!r}")
     r["label"] = run_label(r)
+    r["folder"] = str(folder)  # where the tables say the run came from
     # Recompute the metrics from the matrices, so the tables never trust a stale summary.
     r["metrics"] = aggregate_metrics([cl_metrics(m) for m in r["accuracy_matrix"]])
     # The new-agent methods' other reading: each earlier task scored with its own agent (derived exactly
@@ -629,11 +630,7 @@ def main(argv=None):
         if not args.notes.is_file():
             p.error(f"--notes {args.notes} not found")
         notes = args.notes.read_text()
-    runs = []
-    for folder in args.runs:
-        r = load_run(folder)
-        r["folder"] = str(folder)
-        runs.append(r)
+    runs = [load_run(folder) for folder in args.runs]
     command = "python -m experiments.report " + " ".join(str(f) for f in args.runs)
     for flag, value in (("--out", args.out), ("--plot", args.plot), ("--notes", args.notes)):
         if value is not None:

@@ -50,11 +50,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not 0.0 < args.level <= 1.0:
         p.error(f"--level must be in (0, 1], got {args.level}")
-    runs = []
-    for folder in args.runs:
-        r = load_run(folder)
-        r["folder"] = str(folder)
-        runs.append(r)
+    runs = [load_run(folder) for folder in args.runs]
     for r in runs:
         counts = opened(r, args.level)
         print(f"{r['folder']} ({r['label']}, seeds {','.join(map(str, r['seeds']))}): "
