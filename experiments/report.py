@@ -405,21 +405,21 @@ def pooled_held_out(runs: list[dict]) -> list[dict]:
     from experiments.seeds import TUNING_SEEDS
     from hnppo_jax.metrics import interval_estimates
 
+    # The label and the protocol follow from these (run_label, run_protocol), so members share them too.
     def key(r):
-        return (r["label"], r["method"], r.get("preset"), run_protocol(r),
-                json.dumps(r.get("config") or {}, sort_keys=True))
+        return r["method"], r.get("preset"), json.dumps(r.get("config") or {}, sort_keys=True)
 
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
         if len(r["tasks"]) == 6 and not set(r["seeds"]) & set(TUNING_SEEDS):
             groups.setdefault(key(r), []).append(r)
     pooled = []
-    for (label, _, _, protocol, _), members in groups.items():
+    for members in groups.values():
         seeds = [s for r in members for s in r["seeds"]]
         if len(members) < 2 or len(set(seeds)) != len(seeds):
             continue  # one set, or overlapping sets (a rerun, not a second sample)
         per_seed = [d for r in members for d in r["metrics"]["per_seed"]]
-        pooled.append({"label": label, "protocol": protocol, "folders": [r["folder"] for r in members],
+        pooled.append({"label": members[0]["label"], "protocol": run_protocol(members[0]), "folders": [r["folder"] for r in members],
                        "seeds": seeds,
                        "accuracy": interval_estimates([d["accuracy"] for d in per_seed]),
                        "remembering": interval_estimates([d["remembering"] for d in per_seed])})

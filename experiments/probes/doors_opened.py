@@ -23,8 +23,9 @@ def door_kind(task: int) -> str:
     from door_mjx import tasks as tasks_lib
 
     t = tasks_lib.TASKS[task]
-    handle = "pull bar" if t.handle == tasks_lib.PULL else "lever"
-    return handle if t.handle == tasks_lib.PULL else f"{handle} {'pull' if t.opening > 0 else 'push'}"
+    if t.handle == tasks_lib.PULL:
+        return "pull bar"
+    return "lever pull" if t.opening > 0 else "lever push"
 
 
 def opened(run: dict, level: float = 0.5) -> dict[int, int]:
