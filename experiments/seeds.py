@@ -9,14 +9,19 @@ HELD_OUT_SEEDS = (100, 200, 300)
 # A second held-out set, for a hypothesis that the first set's rows informed (docs/DECISIONS.md, "Tuning
 # and held-out seeds"); seed_group calls it held-out too.
 FRESH_SEEDS = (400, 500, 600)
+# A third held-out set: by H14 both sets above had informed the compact configurations (docs/DECISIONS.md,
+# "Tuning and held-out seeds"), so a hypothesis drawn from them is confirmed on seeds that no run has used.
+THIRD_SEEDS = (700, 800, 900)
 
 
 def seed_group(seeds) -> str:
     """``tuning`` (all tuning seeds), ``held-out`` (none of them), ``fresh held-out`` (the second held-out
-    set's alone) or ``mixed``."""
+    set's alone), ``third held-out`` (the third set's alone) or ``mixed``."""
     seeds = set(int(s) for s in seeds)
     if seeds <= set(TUNING_SEEDS):
         return "tuning"
     if seeds <= set(FRESH_SEEDS):
         return "fresh held-out"
+    if seeds <= set(THIRD_SEEDS):
+        return "third held-out"
     return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"
