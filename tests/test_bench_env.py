@@ -33,10 +33,39 @@ def test_cpu_limits_measure_the_backend_and_raw_mujoco_on_the_same_batch():
     env = DoorEnv(EnvConfig(backend="mujoco", threads=1))
     lim = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1)
     assert set(lim) == {"cpu_backend", "cpu_backend_compile_s", "raw", "raw_per_step_calls",
-                        "raw_per_step_calls_default_chunk"}
-    assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls", "raw_per_step_calls_default_chunk"))
+                        "raw_per_step_calls_default_chunk", "raw_carried_calls"}
+    assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls", "raw_per_step_calls_default_chunk",
+                                    "raw_carried_calls"))
     off = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, per_step_calls=False)
-    assert off["raw_per_step_calls"] is None and off["raw_per_step_calls_default_chunk"] is None
+    assert all(off[k] is None for k in ("raw_per_step_calls", "raw_per_step_calls_default_chunk", "raw_carried_calls"))
+
+
+def test_carried_raw_calls_follow_the_one_call_trajectory_and_plain_ones_restart():
+    """raw_per_step_calls with ``carry`` starts each policy step where the last one ended (the backend's
+    trajectory, a zero warm start at each step); without it every call starts from the initial states."""
+    import mujoco
+    from mujoco import rollout
+
+    env = DoorEnv(EnvConfig(backend="mujoco", threads=1))
+    backend, sub, n, steps = env._cpu, env.config.physics.substeps, 2, 3
+    models = [env.mj_model] * n
+    datas = [mujoco.MjData(env.mj_model)]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    init = np.zeros((n, mujoco.mj_stateSize(env.mj_model, spec)))
+    for i in range(n):
+        mujoco.mj_getState(env.mj_model, datas[0], init[i], spec)
+    acts = np.random.default_rng(0).uniform(-1, 1, (n, steps, env.mj_model.nu))
+    ctrl = np.repeat(acts, sub, axis=1)
+    one_call, _ = rollout.rollout(models, datas, init, ctrl)
+    idx = (backend._qpos_idx, backend._qvel_idx)
+    init_before = init.copy()
+    carried = bench_env.raw_per_step_calls(models, datas, init, ctrl, sub, carry=idx).copy()
+    plain = bench_env.raw_per_step_calls(models, datas, init, ctrl, sub)
+    np.testing.assert_array_equal(init, init_before)  # the carry works on a copy
+    qvel = backend._qvel_idx
+    gap_carried = np.abs(carried[:, -1, qvel] - one_call[:, -1, qvel]).max()
+    gap_plain = np.abs(plain[:, -1, qvel] - one_call[:, -1, qvel]).max()
+    assert gap_carried < 1e-3 * max(1.0, np.abs(one_call[:, -1, qvel]).max()) < gap_plain
 
 
 def test_rollout_step_profile_times_every_piece_with_and_without_the_physics(capsys):

@@ -14,7 +14,10 @@ At the training batch the run also measures the limit and where the CPU backend'
 ``raw_mujoco_policy_steps_per_s`` (the raw rollout above), ``raw_mujoco_per_step_calls_policy_steps_per_s``
 (the same rollout called once per policy step, as the env must: each call restarts from a state and a zero
 warm start; at the backend's chunk size, and at mujoco's default in alternation:
-``backend_chunk_over_default_chunk``), ``cpu_backend_over_raw``, and ``profile_ms``, one policy step of the whole batch split into
+``backend_chunk_over_default_chunk``), ``raw_carried_calls_policy_steps_per_s`` (the calls once per policy
+step again, each from the previous call's last qpos and qvel: the backend's trajectory and host pattern
+without the callback; ``raw_carried_calls_over_raw`` is what the zero warm start and the restarts cost,
+``cpu_backend_over_raw_carried_calls`` what the callback and the JAX side cost), ``cpu_backend_over_raw``, and ``profile_ms``, one policy step of the whole batch split into
 the JAX side (the env step with the physics replaced by a pure-JAX stand-in), the callback's entry and exit
 (a no-op host function of the same signature, less the JAX side), and on the host the world sync
 (``_sync_worlds``), ``Rollout.rollout`` itself and the state packing (the host function less those two).
@@ -77,7 +80,7 @@ def main(argv=None):
             lim["raw_per_step_calls"]
         c_calls_default = lim["raw_per_step_calls_default_chunk"]
         results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s, cb=cb_rate, cb_compile=cb_compile,
-                          c_calls=c_calls_rate, c_calls_default=c_calls_default)
+                          c_calls=c_calls_rate, c_calls_default=c_calls_default, c_carried=lim["raw_carried_calls"])
         print(f"batch {b:5d}: MJX {mjx_rate:8.0f} policy steps/s (compile {compile_s:5.1f} s) | raw MuJoCo C "
               f"({args.threads} threads) {c_rate:8.0f} ({c_rate / mjx_rate:5.1f}x) | CPU backend in the scan "
               f"{cb_rate:8.0f} ({cb_rate / mjx_rate:5.1f}x MJX, compile {cb_compile:4.1f} s)", flush=True)
@@ -86,7 +89,8 @@ def main(argv=None):
     r = results[args.train_batch]
     print(f"batch {args.train_batch}: raw MuJoCo C called once per policy step {r['c_calls']:8.0f} policy steps/s "
           f"({r['c_calls'] / r['c_calls_default']:.2f}x mujoco's default chunk size); CPU backend over raw "
-          f"{r['cb'] / r['c']:.2f}", flush=True)
+          f"{r['cb'] / r['c']:.2f}; raw calls carrying the trajectory {r['c_carried']:8.0f} ({r['c_carried'] / r['c']:.2f}x "
+          f"the one call; CPU backend over them {r['cb'] / r['c_carried']:.2f})", flush=True)
     print("one policy step of the CPU backend (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
           flush=True)
     print(json.dumps({
@@ -105,6 +109,9 @@ def main(argv=None):
         "cpu_backend_over_raw": round(r["cb"] / r["c"], 3),
         "cpu_backend_over_raw_per_step_calls": round(r["cb"] / r["c_calls"], 3),
         "raw_per_step_calls_default_chunk_policy_steps_per_s": round(r["c_calls_default"], 1),
+        "raw_carried_calls_policy_steps_per_s": round(r["c_carried"], 1),
+        "raw_carried_calls_over_raw": round(r["c_carried"] / r["c"], 3),
+        "cpu_backend_over_raw_carried_calls": round(r["cb"] / r["c_carried"], 3),
         "backend_chunk_over_default_chunk": round(r["c_calls"] / r["c_calls_default"], 3),
         "profile_ms": {k: round(v, 4) for k, v in prof.items()},
         "substeps": sub,
@@ -217,22 +224,30 @@ def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bo
         mujoco.mj_getState(models[i], d0, init[i], spec)
     ctrl = np.repeat(np.asarray(actions).transpose(1, 0, 2), sub, axis=1).astype(np.float64)
     c_t, _ = _time_calls(lambda: rollout.rollout(models, datas, init, ctrl, persistent_pool=True), repeats)
-    calls = calls_default = None
-    if per_step_calls:  # the backend's chunk size and mujoco's default, alternated call by call
-        chunk = cpu_env._cpu._chunk(batch)
-        mine, default = [], []
+    calls = calls_default = carried = None
+    if per_step_calls:  # the backend's chunk size, mujoco's default and the carried state, alternated
+        backend = cpu_env._cpu
+        chunk = backend._chunk(batch)
+        carry = (backend._qpos_idx, backend._qvel_idx)
+        mine, default, carry_t = [], [], []
         for _ in range(repeats):
             mine.append(_time_calls(lambda: raw_per_step_calls(models, datas, init, ctrl, sub, chunk), 1)[0])
             default.append(_time_calls(lambda: raw_per_step_calls(models, datas, init, ctrl, sub), 1)[0])
-        calls, calls_default = (batch * steps / statistics.median(t) for t in (mine, default))
+            carry_t.append(_time_calls(lambda: raw_per_step_calls(models, datas, init, ctrl, sub, chunk, carry), 1)[0])
+        calls, calls_default, carried = (batch * steps / statistics.median(t) for t in (mine, default, carry_t))
     return {"cpu_backend": batch * steps / cb_t, "cpu_backend_compile_s": cb_compile, "raw": batch * steps / c_t,
-            "raw_per_step_calls": calls, "raw_per_step_calls_default_chunk": calls_default}
+            "raw_per_step_calls": calls, "raw_per_step_calls_default_chunk": calls_default,
+            "raw_carried_calls": carried}
 
 
-def raw_per_step_calls(models, datas, init, ctrl, substeps, chunk_size=None):
-    """Raw `mujoco.rollout`, one call per policy step from the same initial states (as the CPU backend
-    calls it: a restart from a state with a zero warm start, outputs preallocated, checks skipped), with
-    ``chunk_size`` envs per thread-pool task (None: mujoco's default)."""
+def raw_per_step_calls(models, datas, init, ctrl, substeps, chunk_size=None, carry=None):
+    """Raw `mujoco.rollout`, one call per policy step (as the CPU backend calls it: a restart from a state
+    with a zero warm start, outputs preallocated, checks skipped), with ``chunk_size`` envs per thread-pool
+    task (None: mujoco's default).
+
+    Each call starts from the same initial states, or with ``carry = (qpos_idx, qvel_idx)`` (where qpos and
+    qvel sit in the state vector) from the previous call's last qpos and qvel, as the backend's steps do:
+    the same trajectory as the one-call rollout, restarted at every policy step with a zero warm start."""
     import mujoco
     import numpy as np
 
@@ -241,11 +256,16 @@ def raw_per_step_calls(models, datas, init, ctrl, substeps, chunk_size=None):
     out = np.empty((n, substeps, init.shape[1]))
     sensordata = np.empty((n, substeps, models[0].nsensordata))
     warm = np.zeros((n, nv))
+    start = init.copy() if carry else init
     chunks = [np.ascontiguousarray(ctrl[:, k:k + substeps]) for k in range(0, ctrl.shape[1], substeps)]
     for c in chunks:
-        runner.rollout(models, datas, init, c, control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
+        runner.rollout(models, datas, start, c, control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
                        nstep=substeps, initial_warmstart=warm, state=out, sensordata=sensordata,
                        chunk_size=chunk_size)
+        if carry:
+            for idx in carry:
+                start[:, idx] = out[:, -1, idx]
+    return out
 
 
 @functools.lru_cache(maxsize=None)
