@@ -247,7 +247,8 @@ def raw_per_step_calls(models, datas, init, ctrl, substeps, chunk_size=None, car
 
     Each call starts from the same initial states, or with ``carry = (qpos_idx, qvel_idx)`` (where qpos and
     qvel sit in the state vector) from the previous call's last qpos and qvel, as the backend's steps do:
-    the same trajectory as the one-call rollout, restarted at every policy step with a zero warm start."""
+    the one-call rollout's trajectory, restarted at every policy step with a zero solver warm start (equal to
+    it where no constraint is active, close to it elsewhere)."""
     import mujoco
     import numpy as np
 
