@@ -419,8 +419,8 @@ def pooled_held_out(runs: list[dict]) -> list[dict]:
         if len(members) < 2 or len(set(seeds)) != len(seeds):
             continue  # one set, or overlapping sets (a rerun, not a second sample)
         per_seed = [d for r in members for d in r["metrics"]["per_seed"]]
-        pooled.append({"label": members[0]["label"], "protocol": run_protocol(members[0]), "folders": [r["folder"] for r in members],
-                       "seeds": seeds,
+        pooled.append({"label": members[0]["label"], "protocol": run_protocol(members[0]),
+                       "folders": [r["folder"] for r in members], "seeds": seeds,
                        "accuracy": interval_estimates([d["accuracy"] for d in per_seed]),
                        "remembering": interval_estimates([d["remembering"] for d in per_seed])})
     return pooled

@@ -59,7 +59,7 @@ def test_carried_raw_calls_follow_the_one_call_trajectory_and_plain_ones_restart
     one_call, _ = rollout.rollout(models, datas, init, ctrl)
     idx = (backend._qpos_idx, backend._qvel_idx)
     init_before = init.copy()
-    carried = bench_env.raw_per_step_calls(models, datas, init, ctrl, sub, carry=idx).copy()
+    carried = bench_env.raw_per_step_calls(models, datas, init, ctrl, sub, carry=idx)  # its own array
     plain = bench_env.raw_per_step_calls(models, datas, init, ctrl, sub)
     np.testing.assert_array_equal(init, init_before)  # the carry works on a copy
     qvel = backend._qvel_idx

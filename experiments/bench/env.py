@@ -17,9 +17,10 @@ warm start; at the backend's chunk size, and at mujoco's default in alternation:
 ``backend_chunk_over_default_chunk``), ``raw_carried_calls_policy_steps_per_s`` (the calls once per policy
 step again, each from the previous call's last qpos and qvel: the backend's trajectory and host pattern
 without the callback; ``raw_carried_calls_over_raw`` is what the zero warm start and the restarts cost,
-``cpu_backend_over_raw_carried_calls`` what the callback and the JAX side cost), ``cpu_backend_over_raw``, and ``profile_ms``, one policy step of the whole batch split into
-the JAX side (the env step with the physics replaced by a pure-JAX stand-in), the callback's entry and exit
-(a no-op host function of the same signature, less the JAX side), and on the host the world sync
+``cpu_backend_over_raw_carried_calls`` what the callback and the JAX side cost), ``cpu_backend_over_raw``,
+and ``profile_ms``, one policy step of the whole batch split into the JAX side (the env step with the
+physics replaced by a pure-JAX stand-in), the callback's entry and exit (a no-op host function of the same
+signature, less the JAX side), and on the host the world sync
 (``_sync_worlds``), ``Rollout.rollout`` itself and the state packing (the host function less those two).
 The last line is a JSON object.
 """
@@ -89,8 +90,9 @@ def main(argv=None):
     r = results[args.train_batch]
     print(f"batch {args.train_batch}: raw MuJoCo C called once per policy step {r['c_calls']:8.0f} policy steps/s "
           f"({r['c_calls'] / r['c_calls_default']:.2f}x mujoco's default chunk size); CPU backend over raw "
-          f"{r['cb'] / r['c']:.2f}; raw calls carrying the trajectory {r['c_carried']:8.0f} ({r['c_carried'] / r['c']:.2f}x "
-          f"the one call; CPU backend over them {r['cb'] / r['c_carried']:.2f})", flush=True)
+          f"{r['cb'] / r['c']:.2f}; raw calls carrying the trajectory {r['c_carried']:8.0f} "
+          f"({r['c_carried'] / r['c']:.2f}x the one call; CPU backend over them {r['cb'] / r['c_carried']:.2f})",
+          flush=True)
     print("one policy step of the CPU backend (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
           flush=True)
     print(json.dumps({
