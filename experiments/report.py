@@ -74,6 +74,8 @@ def run_label(r: dict) -> str:
         label += "+base"  # the chunked network with its base vector (compact-base)
     if r["method"].startswith("hnppo") and hn.get("own_log_std"):
         label += "+own-std"  # the task's own log std in place of the generated one (H11)
+    if r["method"].startswith("hnppo") and hn.get("task_heads"):
+        label += "+heads"  # a stored mean layer per task, the trunk generated (H15)
     if r["method"].startswith("hnppo") and hn.get("chunk_size") and "beta" in hn:  # a compact network
         from experiments.presets import PRESETS
 
@@ -97,7 +99,8 @@ def optimizer_summary(r: dict) -> str:
                         if h.get(key) is not None and (key != "critic_lr" or r["method"] == "hnppo-fc"))
         rule = h.get("update_rule", "paper")
         init = (h.get("hnet_init", "torch") + (" (base vector)" if h.get("base_vector") else "")
-                + (", own log std" if h.get("own_log_std") else ""))
+                + (", own log std" if h.get("own_log_std") else "")
+                + (", task heads" if h.get("task_heads") else ""))
         where = "on the generated network, head solved" if rule == "output" else "on theta"
         return (f"{rule} rule, {init} init: {h.get('adam_flavor', '?')} Adam lr {h.get('lr')} {where}{extra}, "
                 f"clip {h.get('max_grad_norm')}, beta {h.get('beta')}, ent {h.get('loss', {}).get('ent_coef')}, "

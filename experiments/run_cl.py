@@ -223,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HN-PPO, paper rule: the current task's log std is a trainable vector of its own, at PPO's "
                         "init (std 1) at every task start and restart, in place of the generated one (the kept "
                         "networks are evaluated by their mean; docs/DECISIONS.md, H11)")
+    g.add_argument("--task-heads", action="store_true", default=None,
+                   help="HN-PPO, paper rule: each task's actor mean layer is its own, stored per task, at PPO's "
+                        "init at the task's start and every restart; the hypernetwork generates the rest "
+                        "(docs/DECISIONS.md, H15)")
     g.add_argument("--hypernet-hidden", type=_widths, default=None,
                    help="HN-PPO: the hypernetwork's hidden widths, e.g. 640,640 (the reference) or 64,64")
     g.add_argument("--adam-flavor", choices=("torch", "optax"), default=None,
@@ -349,7 +353,8 @@ def build_config(args, parser):
                    "--update-rule": args.update_rule, "--head-bias-lr": args.head_bias_lr,
                    "--hidden-lr": args.hidden_lr, "--embedding-lr": args.embedding_lr,
                    "--task-start": args.task_start, "--transfer-threshold": args.transfer_threshold,
-                   "--critic-start": args.critic_start, "--own-log-std": args.own_log_std}
+                   "--critic-start": args.critic_start, "--own-log-std": args.own_log_std,
+                   "--task-heads": args.task_heads}
         given = [flag for flag, v in hn_only.items() if v is not None]
         if method not in HN_METHODS and given:
             parser.error(f"{'/'.join(given)} apply to the hnppo methods, not {method}")
@@ -372,6 +377,7 @@ def build_config(args, parser):
             chunk_embedding_dim=pick(args.chunk_embedding_dim, hn_default.chunk_embedding_dim),
             base_vector=pick(args.base_vector, hn_default.base_vector),
             own_log_std=pick(args.own_log_std, hn_default.own_log_std),
+            task_heads=pick(args.task_heads, hn_default.task_heads),
             **({} if args.hypernet_hidden is None else {"hypernet_hidden": args.hypernet_hidden}))
         if args.transfer_threshold is not None and hn.task_start not in GATED_STARTS:
             parser.error(f"--transfer-threshold applies to a gated --task-start ({', '.join(GATED_STARTS)}), "

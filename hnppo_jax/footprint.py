@@ -53,10 +53,16 @@ def kept_after_training(config: dict, n_tasks: int) -> dict:
             numbers, per_task, exact, what = theta + emb, 0, 1, "the last task's hypernetwork"
         else:
             output_rule = hn.get("update_rule", "paper") == "output"
-            numbers, per_task = theta + emb * n_tasks, emb
+            per_task = emb
+            heads = ""
+            if hn.get("task_heads"):  # a stored actor mean layer per task beside its embedding
+                head = network["action_dim"] * (list(network["hidden"])[-1] + 1)
+                per_task += head
+                heads = f" and mean layers of {head:,}"
+            numbers = theta + per_task * n_tasks
             exact = hidden[-1] + 1 if output_rule else 0
-            what = (f"hypernetwork ({theta:,}) + {n_tasks} embeddings of {emb}; while training, the regularizer's "
-                    f"targets too ({n_out:,} per earlier task)")
+            what = (f"hypernetwork ({theta:,}) + {n_tasks} embeddings of {emb}{heads}; while training, the "
+                    f"regularizer's targets too ({n_out:,} per earlier task)")
     elif method == "ppo-stored":
         numbers, per_task, exact, what = actor * n_tasks, actor, None, f"{n_tasks} stored actors of {actor:,}"
     else:  # ppo, ppo-finetune: the current agent acts on every task

@@ -29,10 +29,10 @@ from flax import struct
 
 from hnppo_jax.guards import tree_select
 from hnppo_jax.head_step import augmented_features, head_coefficients, solve_head_step
-from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, check_ppo_solve, chunked_inits, critic_mask,
-                                generate_params, hypernet_init, last_hidden, output_layer_mask, ppo_init_flat,
+from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, actor_mean_mask, check_ppo_solve, chunked_inits,
+                                critic_mask, generate_params, hypernet_init, last_hidden, output_layer_mask, ppo_init_flat,
                                 record_targets, solve_chunked_head)
-from hnppo_jax.networks import NetworkSpec, Params, init_critic, unflatten_target
+from hnppo_jax.networks import NetworkSpec, Params, init_actor, init_critic, unflatten_target
 from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
 from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
 from hnppo_jax.regularizer import output_regularizer
@@ -114,6 +114,13 @@ class HNPPOConfig:
     the joint clip and an Adam at ``lr``; the generated log std is not used. Evaluation takes the mean
     action, so what a task keeps is unchanged. Why: a chunked network's restarts otherwise explore with the
     std its shared weights learned on earlier tasks (docs/DECISIONS.md, H11).
+
+    ``task_heads`` (paper rule): each task's actor mean layer is its own, stored per task (a multi-head
+    network whose trunk the hypernetwork generates): at PPO's init (orthogonal, gain 0.01) at the task's
+    start and every restart, trained by the joint clip and an Adam at ``lr``, and read by that task's policy
+    ever after; the generated mean layer is not used, so the regularizer leaves it out. Why: the compact
+    network's drawn attempts at a push door start with the x-slide mean saturated past the action box, as
+    the dense network's did before its output reset (docs/DECISIONS.md, H15).
     """
 
     network: NetworkSpec = NetworkSpec()
@@ -145,6 +152,7 @@ class HNPPOConfig:
     transfer_worlds: int = 32
     start_keep: float = 0.5
     own_log_std: bool = False
+    task_heads: bool = False
 
     def __post_init__(self):
         if not isinstance(self.network, NetworkSpec):
@@ -196,6 +204,11 @@ class HNPPOConfig:
         if self.own_log_std and self.update_rule != "paper":
             raise ValueError("HNPPOConfig.own_log_std needs update_rule='paper' (the output rule's step is solved "
                              "into the generated network, log std included)")
+        if not isinstance(self.task_heads, bool):
+            raise ValueError(f"HNPPOConfig.task_heads must be a bool, got {self.task_heads!r}")
+        if self.task_heads and self.update_rule != "paper":
+            raise ValueError("HNPPOConfig.task_heads needs update_rule='paper' (the output rule's step is solved "
+                             "into the generated output layer)")
         group_rates = (self.head_lr, self.head_bias_lr, self.hidden_lr, self.embedding_lr)
         if self.update_rule == "output" and any(v is not None for v in group_rates):
             raise ValueError("HNPPOConfig: head_lr/head_bias_lr/hidden_lr/embedding_lr do not apply with "
@@ -245,6 +258,10 @@ class HNPPOState:
     # own_log_std: the current task's log std and its Adam state; None otherwise (the same structure rule).
     log_std: jax.Array | None = None
     log_std_opt_state: Any = None
+    # task_heads: every task's stored actor mean layer {"weight": [max_tasks, act, hidden], "bias": [max_tasks,
+    # act]} and the current row's Adam state; None otherwise (the same structure rule).
+    heads: Params | None = None
+    head_opt_state: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,6 +270,7 @@ class HNPPOOptimizers:
     embedding: optax.GradientTransformation
     critic: optax.GradientTransformation
     log_std: optax.GradientTransformation
+    head: optax.GradientTransformation
 
 
 def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
@@ -277,7 +295,7 @@ def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
         theta=theta_opt,
         embedding=adam(config.lr if config.embedding_lr is None else config.embedding_lr),
         critic=adam(config.lr if config.critic_lr is None else config.critic_lr),
-        log_std=adam(config.lr))
+        log_std=adam(config.lr), head=adam(config.lr))
 
 
 def _fresh_log_std(opts: HNPPOOptimizers, config: HNPPOConfig) -> dict:
@@ -286,6 +304,32 @@ def _fresh_log_std(opts: HNPPOOptimizers, config: HNPPOConfig) -> dict:
         return {"log_std": None, "log_std_opt_state": None}
     log_std = jnp.zeros((config.network.action_dim,), jnp.float32)
     return {"log_std": log_std, "log_std_opt_state": opts.log_std.init(log_std)}
+
+
+def _task_head(heads: Params, task_id: jax.Array | int) -> Params:
+    return jax.tree_util.tree_map(lambda a: a[task_id], heads)
+
+
+def _fresh_heads(opts: HNPPOOptimizers, config: HNPPOConfig, heads: Params | None, task_id: jax.Array,
+                 initialized: jax.Array, key: jax.Array) -> dict:
+    """Under ``task_heads``: task ``task_id``'s mean layer at PPO's init (kept where the slot already holds
+    the task, as its embedding is) with a new Adam state; None fields otherwise."""
+    if not config.task_heads:
+        return {"heads": None, "head_opt_state": None}
+    init = init_actor(key, config.network)["mean"]
+    if heads is None:
+        heads = jax.tree_util.tree_map(lambda a: jnp.zeros((config.max_tasks,) + a.shape, a.dtype), init)
+    row = jax.tree_util.tree_map(lambda new, old: jnp.where(initialized, old, new), init, _task_head(heads, task_id))
+    heads = jax.tree_util.tree_map(lambda a, r: a.at[task_id].set(r), heads, row)
+    return {"heads": heads, "head_opt_state": opts.head.init(row)}
+
+
+def _penalized_entries(config: HNPPOConfig) -> jax.Array | None:
+    """The generated numbers the regularizer holds: all of them, or under ``task_heads`` all but the actor's
+    mean layer (no policy reads it)."""
+    if not config.task_heads:
+        return None
+    return ~actor_mean_mask(config.hypernet_spec)
 
 
 def paced_rates(theta: Params, pace: float, spec: HypernetSpec, key: jax.Array | None = None,
@@ -331,7 +375,8 @@ def hnppo_init(key: jax.Array, config: HNPPOConfig) -> HNPPOState:
         critic_opt_state=None if critic is None else opts.critic.init(critic),
         skipped_steps=jnp.zeros((), jnp.int32),
         start_transfer=jnp.full((), -1.0, jnp.float32) if config.task_start in GATED_STARTS else None,
-        **_fresh_log_std(opts, config))
+        **_fresh_log_std(opts, config),
+        **_fresh_heads(opts, config, None, jnp.zeros((), jnp.int32), jnp.ones((), bool), critic_key))
 
 
 def _theta_opt_init(opts: HNPPOOptimizers, theta: Params, config: HNPPOConfig) -> Any:
@@ -409,7 +454,9 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         theta_opt_state=_theta_opt_init(opts, theta, config),
         embedding_opt_state=opts.embedding.init(row),
         critic_opt_state=None if critic is None else opts.critic.init(critic),
-        **_fresh_log_std(opts, config))
+        **_fresh_log_std(opts, config),
+        **_fresh_heads(opts, config, state.heads, task_id, state.embedding_initialized[task_id],
+                       jax.random.fold_in(critic_key, 3)))
 
 
 def _source_slot(task_id: jax.Array, source: jax.Array | int | None) -> jax.Array:
@@ -464,6 +511,8 @@ def task_params(state: HNPPOState, task_id: jax.Array | int, config: HNPPOConfig
     actor = generated["actor"]
     if config.own_log_std:
         actor = {**actor, "log_std": state.log_std}
+    if config.task_heads:
+        actor = {**actor, "mean": _task_head(state.heads, task_id)}
     return actor, critic
 
 
@@ -490,22 +539,29 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
     spec = config.hypernet_spec
     opts = make_optimizers(config)
 
-    def objective(theta, embedding, critic, log_std, batch):
+    entries = _penalized_entries(config)
+
+    def objective(theta, embedding, critic, log_std, head, batch):
         generated = generate_params(theta, embedding, spec)
         critic_params = generated["critic"] if config.generated_critic else critic
         actor = generated["actor"] if log_std is None else {**generated["actor"], "log_std": log_std}
+        if head is not None:
+            actor = {**actor, "mean": head}
         return loss_fn(actor, critic_params, batch)
 
     def update_step(state: HNPPOState, batch: Any) -> tuple[HNPPOState, dict]:
         task_id = state.task_id
         embedding = state.embeddings[task_id]
 
-        # 1. loss and gradient over (theta, current embedding, fresh critic or None, own log std or None).
-        (loss, aux), grads = jax.value_and_grad(objective, argnums=(0, 1, 2, 3), has_aux=True)(
-            state.theta, embedding, state.critic, state.log_std, batch)
+        head = None if state.heads is None else _task_head(state.heads, task_id)
+        # 1. loss and gradient over (theta, current embedding, fresh critic, own log std, task head; the
+        # last three None where absent).
+        (loss, aux), grads = jax.value_and_grad(objective, argnums=(0, 1, 2, 3, 4), has_aux=True)(
+            state.theta, embedding, state.critic, state.log_std, head, batch)
         # 2. one joint global-norm clip.
-        (g_theta, g_embedding, g_critic, g_log_std), grad_norm = clip_by_joint_norm(grads, config.max_grad_norm)
-        clipped_norm = optax.tree.norm((g_theta, g_embedding, g_critic, g_log_std))
+        (g_theta, g_embedding, g_critic, g_log_std, g_head), grad_norm = clip_by_joint_norm(
+            grads, config.max_grad_norm)
+        clipped_norm = optax.tree.norm((g_theta, g_embedding, g_critic, g_log_std, g_head))
 
         # 3. the embedding's step.
         emb_update, embedding_opt_state = opts.embedding.update(g_embedding, state.embedding_opt_state, embedding)
@@ -519,7 +575,7 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
                 delta = jax.tree_util.tree_map(jnp.zeros_like, state.theta)
             reg_loss, g_reg = jax.value_and_grad(output_regularizer)(
                 state.theta, delta, state.embeddings, state.targets, state.target_mask, task_id,
-                config.beta, spec)
+                config.beta, spec, entries)
         else:  # beta = 0 (ablation): the regularizer is identically zero; skip its cost.
             reg_loss = jnp.zeros((), jnp.float32)
             g_reg = jax.tree_util.tree_map(jnp.zeros_like, state.theta)
@@ -536,6 +592,11 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         if config.own_log_std:
             log_std_update, log_std_opt_state = opts.log_std.update(g_log_std, state.log_std_opt_state, log_std)
             log_std = optax.apply_updates(log_std, log_std_update)
+        heads, head_opt_state = state.heads, state.head_opt_state
+        if config.task_heads:
+            head_update, head_opt_state = opts.head.update(g_head, state.head_opt_state, head)
+            new_head = optax.apply_updates(head, head_update)
+            heads = jax.tree_util.tree_map(lambda a, r: a.at[task_id].set(r), state.heads, new_head)
 
         reg_grad_norm = optax.tree.norm(g_reg)
         finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
@@ -543,7 +604,7 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         stepped = state.replace(theta=theta, embeddings=embeddings, critic=critic,
                                 theta_opt_state=theta_opt_state, embedding_opt_state=embedding_opt_state,
                                 critic_opt_state=critic_opt_state, log_std=log_std,
-                                log_std_opt_state=log_std_opt_state)
+                                log_std_opt_state=log_std_opt_state, heads=heads, head_opt_state=head_opt_state)
         return _guarded(state, stepped, finite, {"loss": loss, **aux, "grad_norm": grad_norm,
                                                  "clipped_grad_norm": clipped_norm, "reg_loss": reg_loss,
                                                  "reg_grad_norm": reg_grad_norm})

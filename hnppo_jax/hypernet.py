@@ -277,6 +277,13 @@ def output_layer_mask(spec: HypernetSpec) -> jax.Array:
     return jnp.concatenate(pieces)
 
 
+def actor_mean_mask(spec: HypernetSpec) -> jax.Array:
+    """``[n_outputs]`` bool: the generated numbers of the actor's mean layer (weight and bias, no log-std)."""
+    pieces = [jnp.full((math.prod(shape),), path.startswith("actor/mean/"), bool)
+              for path, shape in target_shapes(spec.target, spec.generated_critic).items()]
+    return jnp.concatenate(pieces)
+
+
 def critic_mask(spec: HypernetSpec) -> jax.Array:
     """``[n_outputs]`` bool: the generated critic's numbers (all False without a generated critic)."""
     pieces = [jnp.full((math.prod(shape),), path.startswith("critic/"), bool)

@@ -18,7 +18,8 @@ from hnppo_jax.hypernet import HypernetSpec, hypernet_apply
 
 
 def output_regularizer(theta: Any, delta: Any, embeddings: jax.Array, targets: jax.Array, mask: jax.Array,
-                       task_id: jax.Array, beta: float | jax.Array, spec: HypernetSpec) -> jax.Array:
+                       task_id: jax.Array, beta: float | jax.Array, spec: HypernetSpec,
+                       entries: jax.Array | None = None) -> jax.Array:
     """Scalar regularizer; differentiate w.r.t. ``theta`` (its gradient is taken at ``theta + delta``).
 
     Args:
@@ -29,6 +30,8 @@ def output_regularizer(theta: Any, delta: Any, embeddings: jax.Array, targets: j
       mask: ``[max_tasks]`` bool, the recorded slots; intersected with ``arange(max_tasks) < task_id`` so the
         current and later tasks never contribute.
       task_id: T, traced int. The mean is over T tasks; zero when T = 0 (divides by max(T, 1)).
+      entries: ``[n_outputs]`` bool, the generated numbers held (None: all); the others are numbers no
+        policy reads (HNPPOConfig.task_heads).
     """
     max_tasks = embeddings.shape[0]
     active = jnp.logical_and(mask, jnp.arange(max_tasks) < task_id)
@@ -36,6 +39,8 @@ def output_regularizer(theta: Any, delta: Any, embeddings: jax.Array, targets: j
     frozen_embeddings = jax.lax.stop_gradient(embeddings)
     outputs = jax.vmap(lambda e: hypernet_apply(shifted, e, spec))(frozen_embeddings)
     diff = jax.lax.stop_gradient(targets) - outputs
+    if entries is not None:
+        diff = jnp.where(entries, diff, 0.0)
     # where (not multiply) so a non-finite value in an unused slot cannot leak in as 0 * inf.
     per_task = jnp.where(active, jnp.sum(diff * diff, axis=-1), 0.0)
     n_tasks = jnp.maximum(jnp.asarray(task_id, jnp.float32), 1.0)

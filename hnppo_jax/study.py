@@ -218,9 +218,21 @@ def load_checkpoint(path: Path, agents_template, actor_template):
 
     tree = _checkpointer(reader=True).restore(path.absolute())
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
-    agents = serialization.from_state_dict(agents_template, tree["agents"])
+    agents = serialization.from_state_dict(agents_template, _absent_as_none(agents_template, tree["agents"]))
     actors = {int(k): to_jnp(serialization.from_state_dict(actor_template, v)) for k, v in tree["actors"].items()}
     return to_jnp(agents), actors, json.loads(progress_path(path).read_text())
+
+
+def _absent_as_none(template, saved):
+    """``saved`` with the template's None-valued state fields filled in where a checkpoint written before
+    the field existed lacks them (an option that was off then, as every option added later is)."""
+    import dataclasses
+
+    if not (dataclasses.is_dataclass(template) and isinstance(saved, dict)):
+        return saved
+    absent = {f.name: None for f in dataclasses.fields(template)
+              if f.name not in saved and getattr(template, f.name) is None}
+    return {**saved, **absent}
 
 
 def finished_checkpoints(out: Path) -> list[Path]:

@@ -334,3 +334,86 @@ def test_the_gated_embedding_start_copies_where_the_previous_network_transfers_a
             "hnppo-fc", "previous-embedding")
     dataclasses.replace(protocol_lib.ADAPTIVE_EMBEDDING, restart_source="previous").check_method(
         "hnppo-fc", "embedding-gated")
+
+
+def test_task_heads_start_at_ppos_init_train_are_kept_per_task_and_leave_the_penalty():
+    """task_heads: each task's mean layer is its own row, at PPO's init at each start (a restart too), moved
+    by the update step, read by that task's policy after later tasks start; the penalty does not hold the
+    generated mean layer no policy reads, and holds the rest as before."""
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, make_update_step, start_task, task_params
+    from hnppo_jax.hypernet import actor_mean_mask, hypernet_apply
+    from hnppo_jax.networks import init_actor
+    from hnppo_jax.ppo import PPOBatch
+    from hnppo_jax.regularizer import output_regularizer
+
+    cfg = HNPPOConfig(generated_critic=False, hypernet_hidden=(64, 64), chunk_size=256, base_vector=True,
+                      hnet_init="bias", task_start="drawn", lr=1e-2, max_grad_norm=1.0, beta=5.0, task_heads=True)
+    plain = dataclasses.replace(cfg, task_heads=False)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    actor, _ = task_params(state, 0, cfg)
+    assert float(jnp.max(jnp.abs(actor["mean"]["bias"]))) == 0.0
+    # PPO's gain-0.01 orthogonal mean layer: entries of about 0.01 / 8, against the generated layer's
+    assert 0 < float(jnp.std(actor["mean"]["weight"])) < 0.01
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    batch = PPOBatch(obs=jax.random.normal(k[0], (64, 15)), actions=jax.random.normal(k[1], (64, 6)),
+                     old_log_probs=jnp.full((64,), -8.0), old_values=jnp.zeros(64),
+                     advantages=jax.random.normal(k[2], (64,)), returns=jax.random.normal(k[3], (64,)))
+    step = jax.jit(make_update_step(cfg))
+    s = state
+    for _ in range(3):
+        s, m = step(s, batch)
+    assert int(m["nonfinite"]) == 0
+    trained, _ = task_params(s, 0, cfg)
+    assert not np.allclose(trained["mean"]["weight"], actor["mean"]["weight"])
+    generated, _ = task_params(s, 0, plain)
+    np.testing.assert_array_equal(trained["hidden_0"]["weight"], generated["hidden_0"]["weight"])
+    assert not np.allclose(trained["mean"]["weight"], generated["mean"]["weight"])
+    # the next task gets a fresh head and task 0 keeps its trained one
+    nxt = start_task(s, 1, jax.random.PRNGKey(5), cfg)
+    np.testing.assert_array_equal(task_params(nxt, 0, cfg)[0]["mean"]["weight"], trained["mean"]["weight"])
+    new_head = task_params(nxt, 1, cfg)[0]["mean"]
+    assert float(jnp.max(jnp.abs(new_head["bias"]))) == 0.0 and float(jnp.std(new_head["weight"])) < 0.01
+    # a restart of task 0 (the state before it) begins at PPO's init again, with Adam restarted
+    again = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(7), cfg)
+    ref = init_actor(jax.random.PRNGKey(0), cfg.network)["mean"]
+    assert task_params(again, 0, cfg)[0]["mean"]["weight"].shape == ref["weight"].shape
+    assert all(float(jnp.max(jnp.abs(a))) == 0.0 for a in jax.tree_util.tree_leaves(again.head_opt_state)
+               if a.dtype != jnp.int32)
+    # the penalty: moving only the generated mean layer costs nothing with task heads, and something without
+    spec = cfg.hypernet_spec
+    mean_entries = actor_mean_mask(spec)
+    targets = jnp.where(mean_entries, nxt.targets + 1.0, nxt.targets)
+    zero = jax.tree_util.tree_map(jnp.zeros_like, nxt.theta)
+    held = output_regularizer(nxt.theta, zero, nxt.embeddings, targets, nxt.target_mask, nxt.task_id, 5.0, spec,
+                              ~mean_entries)
+    full = output_regularizer(nxt.theta, zero, nxt.embeddings, targets, nxt.target_mask, nxt.task_id, 5.0, spec)
+    assert float(held) < 1e-6 < float(full)
+    np.testing.assert_allclose(nxt.targets[0], hypernet_apply(s.theta, s.embeddings[0], spec), rtol=1e-6)
+    # without it the state keeps its structure (earlier checkpoints load)
+    assert start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain).heads is None
+
+
+def test_task_heads_are_refused_where_the_step_is_solved_and_counted_in_the_footprint(capsys):
+    from experiments import run_cl
+    from hnppo_jax.footprint import kept_after_training
+    from hnppo_jax.hnppo import HNPPOConfig
+
+    with pytest.raises(ValueError, match="task_heads needs update_rule='paper'"):
+        HNPPOConfig(update_rule="output", task_heads=True)
+    with pytest.raises(ValueError, match="task_heads must be a bool"):
+        HNPPOConfig(task_heads=1)
+    parser = run_cl.build_parser()
+    base = ["--out", "x", "--tasks", "0-5", "--seeds", "1"]
+    config = run_cl.build_config(parser.parse_args(
+        ["--method", "hnppo-fc", "--preset", "compact-base", "--task-heads", *base]), parser)
+    assert config.hnppo.task_heads and config.hnppo.chunk_size > 0
+    plain = run_cl.build_config(parser.parse_args(["--method", "hnppo-fc", "--preset", "compact-base", *base]), parser)
+    as_dict = lambda c: {"method": c.method, "hnppo": dataclasses.asdict(c.hnppo)}
+    with_heads, without = (kept_after_training(as_dict(c), 6) for c in (config, plain))
+    assert with_heads["numbers"] - without["numbers"] == 6 * (6 * 64 + 6)  # a 64-to-6 mean layer per task
+    assert with_heads["compression_ratio"] < 1
+    for argv, message in ((["--method", "hnppo", "--preset", "cpu", "--task-heads"], "needs update_rule='paper'"),
+                          (["--method", "ppo", "--task-heads"], "apply to the hnppo methods")):
+        with pytest.raises(SystemExit):
+            run_cl.build_config(parser.parse_args([*argv, *base]), parser)
+        assert message in capsys.readouterr().err

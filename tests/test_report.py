@@ -210,6 +210,9 @@ def test_a_run_with_the_base_vector_gets_its_own_row_label():
     # and one with the task's own log std (H11)
     assert run_label({**run("hnppo-fc", **compact, own_log_std=True), "preset": "compact-base"}) == \
         "hnppo-fc+base+own-std"
+    # and one with a stored mean layer per task (H15)
+    assert run_label({**run("hnppo-fc", **compact, task_heads=True), "preset": "compact-base"}) == \
+        "hnppo-fc+base+heads"
     # and one whose tasks start at a drawn embedding under restarts (H12); the compact preset's drawn start
     # under the paper protocol is that preset's own row
     def with_protocol(r, name):
