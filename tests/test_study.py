@@ -438,3 +438,26 @@ def test_select_seeds_takes_each_seeds_slice_from_the_chosen_tree():
     np.testing.assert_array_equal(got["w"], [[0, 1], [-2, -3], [4, 5]])
     np.testing.assert_array_equal(got["k"], [1, 8, 3])
     assert got["n"] is None
+
+
+def test_a_checkpoint_from_before_an_off_option_s_state_field_loads_and_a_missing_array_does_not():
+    """A state field added later with its option off (None) is absent from older checkpoints: it loads as
+    None; an absent field that holds an array in the template is still an error."""
+    import jax.numpy as jnp
+    from flax import serialization, struct
+
+    from hnppo_jax.study import _absent_as_none
+
+    @struct.dataclass
+    class State:
+        theta: jnp.ndarray
+        heads: object = None
+
+    template = State(theta=jnp.zeros(3))
+    saved = {"theta": jnp.ones(3)}
+    with pytest.raises(ValueError, match="Missing field heads"):
+        serialization.from_state_dict(template, saved)
+    loaded = serialization.from_state_dict(template, _absent_as_none(template, saved))
+    assert loaded.heads is None and float(loaded.theta.sum()) == 3.0
+    with pytest.raises(ValueError, match="Missing field theta"):
+        serialization.from_state_dict(template, _absent_as_none(template, {"heads": None}))

@@ -284,6 +284,43 @@ def test_step_size_probe_measures_every_actor_layer_and_refuses_bad_input(runs, 
     assert "--chunks must be >= 1" in capsys.readouterr().err
 
 
+def test_start_action_probe_reads_each_kept_network_at_the_next_tasks_reset_and_refuses_what_it_cannot(runs, capsys):
+    """experiments.probes.start_action: what it reports for a kept network is that task's stored actor's mean
+    at the next task's fresh envs (the checkpoint's own record of the actor), per seed; a PPO study, a
+    missing checkpoint and bad attempts are refused in a line."""
+    import jax
+
+    from experiments.probes import start_action
+    from hnppo_jax import study as study_lib
+    from hnppo_jax.networks import actor_apply
+
+    _, outs = runs
+    got = start_action.main([str(outs["hnppo"]), "--after", "0", "--attempts", "0,1"])
+    assert [a["attempt"] for a in got["attempts"]] == [0, 1] and got["task"] == 1
+    assert np.array(got["attempts"][0]["new"]).shape == (2, 6) and list(got["attempts"][0]["kept"]) == [0]
+    study = json.loads((outs["hnppo"] / "study.json").read_text())
+    config = study_lib.config_from_study(study).without_schedule()
+    seeds = jax.numpy.asarray(study["seeds"], jax.numpy.uint32)
+    progs = study_lib.agent_programs(config)
+    agents = progs["init"](seeds)
+    agents, actors, _ = study_lib.load_checkpoint(outs["hnppo"] / "checkpoints" / "after_task_0", agents,
+                                                  progs["actor"](agents, 0))
+    for a in got["attempts"]:
+        carry, _ = study_lib.begin_task(config, progs, study_lib.reset_program(config.env, config.num_envs), seeds,
+                                        agents, 1, 1, attempt=a["attempt"])
+        stored = np.asarray(jax.vmap(actor_apply)(actors[0], carry.env_state.obs)[0]).mean(1)
+        np.testing.assert_allclose(a["kept"][0], stored, atol=2e-3)  # the probe rounds to 3 places
+    assert got["ppo_init_size"] < 0.05 and "attempt 1 seed 2" in capsys.readouterr().out
+    for argv, message in (([str(outs["ppo"]), "--after", "0"], "a ppo study"),
+                          ([str(outs["hnppo"]), "--after", "4"], "not a finished checkpoint"),
+                          ([str(outs["hnppo"]), "--after", "1"], "no task after position 1")):
+        with pytest.raises(SystemExit, match=message):
+            start_action.main(argv)
+    with pytest.raises(SystemExit):
+        start_action.main([str(outs["hnppo"]), "--after", "0", "--attempts", "x"])
+    assert "--attempts must be integers" in capsys.readouterr().err
+
+
 def test_log_std_probe_reads_the_std_each_task_generates_and_refuses_what_it_cannot_read(runs, capsys):
     """experiments.probes.log_std: task 1's start records task 0's network as theta left it, so the probe's
     task-0 figure after task 0 (generated from that checkpoint's theta and embedding) is the log std of
