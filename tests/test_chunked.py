@@ -278,21 +278,22 @@ def test_an_own_log_std_starts_at_ppos_init_at_every_start_trains_and_is_what_th
     assert start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain).log_std is None
 
 
-def test_an_own_log_std_is_refused_where_the_step_is_solved(capsys):
+@pytest.mark.parametrize("field, flag", [("own_log_std", "--own-log-std"), ("task_heads", "--task-heads")])
+def test_an_option_of_the_tasks_own_is_refused_where_the_step_is_solved(capsys, field, flag):
     from experiments import run_cl
     from hnppo_jax.hnppo import HNPPOConfig
 
-    with pytest.raises(ValueError, match="own_log_std needs update_rule='paper'"):
-        HNPPOConfig(update_rule="output", own_log_std=True)
-    with pytest.raises(ValueError, match="own_log_std must be a bool"):
-        HNPPOConfig(own_log_std=1)
+    with pytest.raises(ValueError, match=f"{field} needs update_rule='paper'"):
+        HNPPOConfig(update_rule="output", **{field: True})
+    with pytest.raises(ValueError, match=f"{field} must be a bool"):
+        HNPPOConfig(**{field: 1})
     parser = run_cl.build_parser()
     base = ["--out", "x", "--tasks", "0-2", "--seeds", "1"]
     config = run_cl.build_config(parser.parse_args(
-        ["--method", "hnppo-fc", "--preset", "compact-base", "--own-log-std", *base]), parser)
-    assert config.hnppo.own_log_std and config.hnppo.chunk_size > 0
-    for argv, message in ((["--method", "hnppo", "--preset", "cpu", "--own-log-std"], "needs update_rule='paper'"),
-                          (["--method", "ppo", "--own-log-std"], "apply to the hnppo methods")):
+        ["--method", "hnppo-fc", "--preset", "compact-base", flag, *base]), parser)
+    assert getattr(config.hnppo, field) and config.hnppo.chunk_size > 0
+    for argv, message in ((["--method", "hnppo", "--preset", "cpu", flag], "needs update_rule='paper'"),
+                          (["--method", "ppo", flag], "apply to the hnppo methods")):
         with pytest.raises(SystemExit):
             run_cl.build_config(parser.parse_args([*argv, *base]), parser)
         assert message in capsys.readouterr().err
@@ -393,27 +394,15 @@ def test_task_heads_start_at_ppos_init_train_are_kept_per_task_and_leave_the_pen
     assert start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain).heads is None
 
 
-def test_task_heads_are_refused_where_the_step_is_solved_and_counted_in_the_footprint(capsys):
+def test_task_heads_are_counted_in_the_footprint():
+    """Six stored 64-to-6 mean layers beside the compact network: still below the six actors it stands for."""
     from experiments import run_cl
     from hnppo_jax.footprint import kept_after_training
-    from hnppo_jax.hnppo import HNPPOConfig
 
-    with pytest.raises(ValueError, match="task_heads needs update_rule='paper'"):
-        HNPPOConfig(update_rule="output", task_heads=True)
-    with pytest.raises(ValueError, match="task_heads must be a bool"):
-        HNPPOConfig(task_heads=1)
     parser = run_cl.build_parser()
-    base = ["--out", "x", "--tasks", "0-5", "--seeds", "1"]
-    config = run_cl.build_config(parser.parse_args(
-        ["--method", "hnppo-fc", "--preset", "compact-base", "--task-heads", *base]), parser)
-    assert config.hnppo.task_heads and config.hnppo.chunk_size > 0
-    plain = run_cl.build_config(parser.parse_args(["--method", "hnppo-fc", "--preset", "compact-base", *base]), parser)
+    base = ["--method", "hnppo-fc", "--preset", "compact-base", "--out", "x", "--tasks", "0-5", "--seeds", "1"]
     as_dict = lambda c: {"method": c.method, "hnppo": dataclasses.asdict(c.hnppo)}
-    with_heads, without = (kept_after_training(as_dict(c), 6) for c in (config, plain))
-    assert with_heads["numbers"] - without["numbers"] == 6 * (6 * 64 + 6)  # a 64-to-6 mean layer per task
-    assert with_heads["compression_ratio"] < 1
-    for argv, message in ((["--method", "hnppo", "--preset", "cpu", "--task-heads"], "needs update_rule='paper'"),
-                          (["--method", "ppo", "--task-heads"], "apply to the hnppo methods")):
-        with pytest.raises(SystemExit):
-            run_cl.build_config(parser.parse_args([*argv, *base]), parser)
-        assert message in capsys.readouterr().err
+    with_heads, without = (kept_after_training(as_dict(run_cl.build_config(parser.parse_args(argv), parser)), 6)
+                           for argv in ([*base, "--task-heads"], base))
+    assert with_heads["numbers"] - without["numbers"] == 6 * (6 * 64 + 6)
+    assert with_heads["per_task"] - without["per_task"] == 6 * 64 + 6 and with_heads["compression_ratio"] < 1

@@ -317,7 +317,7 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
 
 
 # The flags a replayed study ran with beside its preset (H10: compact-base at a softer penalty; H11: the
-# task's own log std).
+# task's own log std; H15: a stored mean layer per task).
 REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-beta05-heldout-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-ownstd-0-2-3s": ("--own-log-std",),
@@ -328,6 +328,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-drawn-fresh-0-5-3s": ("--task-start", "drawn", "--restart-source", "previous"),
                   "compact-fc-base-drawn-ownstd-0-5-3s": ("--task-start", "drawn", "--restart-source", "previous",
                                                           "--own-log-std"),
+                  "compact-fc-base-drawn-heads-0-5-3s": ("--task-start", "drawn", "--restart-source", "previous",
+                                                         "--own-log-std", "--task-heads"),
                   "compact-fc-base-gated-0-2-3s": ("--task-start", "embedding-gated", "--transfer-threshold", "0.9",
                                                    "--restart-source", "previous"),
                   "compact-fc-base-gated-heldout-0-5-3s": ("--task-start", "embedding-gated", "--transfer-threshold",
@@ -354,6 +356,7 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-drawn-fresh-0-2-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-drawn-fresh-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-drawn-ownstd-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-drawn-heads-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-0-2-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heldout-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
