@@ -20,10 +20,11 @@ def test_profile_splits_a_step_and_leaves_the_physics_as_it_was():
 
     prof = bench_env.profile_cpu_step(env, batch=3, steps=2, repeats=1)
     assert set(prof) == {"total", "jax_side", "callback_entry_exit", "world_sync", "state_packing", "rollout",
-                         "host_total"}
+                         "host_total", "state_packing_direct"}
     assert all(math.isfinite(v) and v >= 0 for v in prof.values())
     assert prof["rollout"] > 0 and prof["total"] > 0
     assert prof["world_sync"] + prof["rollout"] <= prof["host_total"]
+    assert prof["state_packing_direct"] > 0  # the host step without its rollout, timed directly
     # the wrappers are gone: the same methods, and a new program steps to the same numbers
     assert (env._cpu._host_step, env._cpu._sync_worlds, env._cpu._rollout) == (host, sync, rollout)
     np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(env.step))(s, a).obs), before)

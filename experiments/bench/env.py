@@ -21,7 +21,9 @@ without the callback; ``raw_carried_calls_over_raw`` is what the zero warm start
 and ``profile_ms``, one policy step of the whole batch split into the JAX side (the env step with the
 physics replaced by a pure-JAX stand-in), the callback's entry and exit (a no-op host function of the same
 signature, less the JAX side), and on the host the world sync
-(``_sync_worlds``), ``Rollout.rollout`` itself and the state packing (the host function less those two).
+(``_sync_worlds``), ``Rollout.rollout`` itself and the state packing (the host function less those two;
+``state_packing_direct``: the host function with a no-op rollout, called from Python on the last step's
+input, with the world sync in it).
 The last line is a JSON object.
 """
 
@@ -323,7 +325,13 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
         return time_calls(fn, spent[name].append)
 
     real_sync, real_rollout = phys._sync_worlds, phys._rollout
-    phys._host_step, phys._sync_worlds = timed("host", real_host), timed("sync", real_sync)
+    seen = []
+
+    def host_seen(packed):
+        seen[:] = [np.array(packed)]
+        return real_host(packed)
+
+    phys._host_step, phys._sync_worlds = timed("host", host_seen), timed("sync", real_sync)
     phys._rollout = type("TimedRollout", (), {"rollout": staticmethod(timed("rollout", real_rollout.rollout))})()
     try:
         total_ms = per_step_ms(phys.step)
@@ -331,9 +339,21 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
         phys._host_step, phys._sync_worlds, phys._rollout = real_host, real_sync, real_rollout
     calls = repeats * steps  # the timed calls are the last ones
     host, sync, roll = (statistics.median(spent[k][-calls:]) * 1e3 for k in ("host", "sync", "rollout"))
+    # The packing measured directly: the host step on the last input, called from Python with a no-op
+    # rollout, so neither the callback nor the rollout's threads (their writes evict what the host step
+    # reads next) are in it. The subtraction above keeps both.
+    phys._rollout = type("NoRollout", (), {"rollout": staticmethod(lambda *a, **k: None)})()
+    direct = []
+    try:
+        for _ in range(max(repeats * steps, 20)):
+            t0 = time.perf_counter()
+            real_host(seen[0])
+            direct.append(time.perf_counter() - t0)
+    finally:
+        phys._rollout = real_rollout
     return {"total": total_ms, "jax_side": jax_ms, "callback_entry_exit": max(callback_ms - jax_ms, 0.0),
             "world_sync": sync, "state_packing": max(host - sync - roll, 0.0), "rollout": roll,
-            "host_total": host}
+            "host_total": host, "state_packing_direct": statistics.median(direct) * 1e3}
 
 
 if __name__ == "__main__":
