@@ -285,9 +285,9 @@ def test_step_size_probe_measures_every_actor_layer_and_refuses_bad_input(runs, 
 
 
 def test_start_action_probe_reads_each_kept_network_at_the_next_tasks_reset_and_refuses_what_it_cannot(runs, capsys):
-    """experiments.probes.start_action: what it reports for a kept network is that task's stored actor's mean
-    at the next task's fresh envs (the checkpoint's own record of the actor), per seed; a PPO study, a
-    missing checkpoint and bad attempts are refused in a line."""
+    """experiments.probes.start_action: what it reports for a kept network is the mean action, at the next
+    task's fresh envs, of that task's network as the checkpoint holds it (the next task's start keeps it),
+    per seed; a PPO study, a missing checkpoint and bad attempts are refused in a line."""
     import jax
 
     from experiments.probes import start_action
@@ -303,12 +303,13 @@ def test_start_action_probe_reads_each_kept_network_at_the_next_tasks_reset_and_
     seeds = jax.numpy.asarray(study["seeds"], jax.numpy.uint32)
     progs = study_lib.agent_programs(config)
     agents = progs["init"](seeds)
-    agents, actors, _ = study_lib.load_checkpoint(outs["hnppo"] / "checkpoints" / "after_task_0", agents,
-                                                  progs["actor"](agents, 0))
+    agents, _, _ = study_lib.load_checkpoint(outs["hnppo"] / "checkpoints" / "after_task_0", agents,
+                                             progs["actor"](agents, 0))
+    kept = progs["actor"](agents, 0)  # task 0's network as the checkpoint holds it, before any start
     for a in got["attempts"]:
         carry, _ = study_lib.begin_task(config, progs, study_lib.reset_program(config.env, config.num_envs), seeds,
                                         agents, 1, 1, attempt=a["attempt"])
-        stored = np.asarray(jax.vmap(actor_apply)(actors[0], carry.env_state.obs)[0]).mean(1)
+        stored = np.asarray(jax.vmap(actor_apply)(kept, carry.env_state.obs)[0]).mean(1)
         np.testing.assert_allclose(a["kept"][0], stored, atol=2e-3)  # the probe rounds to 3 places
     assert got["ppo_init_size"] < 0.05 and "attempt 1 seed 2" in capsys.readouterr().out
     for argv, message in (([str(outs["ppo"]), "--after", "0"], "a ppo study"),
