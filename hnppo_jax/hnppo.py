@@ -30,8 +30,8 @@ from flax import struct
 from hnppo_jax.guards import tree_select
 from hnppo_jax.head_step import augmented_features, head_coefficients, solve_head_step
 from hnppo_jax.hypernet import (HNET_INITS, HypernetSpec, actor_mean_mask, check_ppo_solve, chunked_inits,
-                                critic_mask, generate_params, hypernet_init, last_hidden, output_layer_mask, ppo_init_flat,
-                                record_targets, solve_chunked_head)
+                                critic_mask, generate_params, hypernet_init, last_hidden, output_layer_mask,
+                                ppo_init_flat, record_targets, solve_chunked_head)
 from hnppo_jax.networks import NetworkSpec, Params, init_actor, init_critic, unflatten_target
 from hnppo_jax.optim import ADAM_FLAVORS, lookahead_step, make_adam
 from hnppo_jax.ppo import PPOLossConfig, make_ppo_loss
@@ -310,6 +310,16 @@ def _task_head(heads: Params, task_id: jax.Array | int) -> Params:
     return jax.tree_util.tree_map(lambda a: a[task_id], heads)
 
 
+def _set_task_head(heads: Params, task_id: jax.Array, row: Params) -> Params:
+    return jax.tree_util.tree_map(lambda a, r: a.at[task_id].set(r), heads, row)
+
+
+def _acting_actor(generated: Params, log_std: jax.Array | None, head: Params | None) -> Params:
+    """The actor that acts: the generated one, with the task's own log std and mean layer where they exist."""
+    actor = generated if log_std is None else {**generated, "log_std": log_std}
+    return actor if head is None else {**actor, "mean": head}
+
+
 def _fresh_heads(opts: HNPPOOptimizers, config: HNPPOConfig, heads: Params | None, task_id: jax.Array,
                  initialized: jax.Array, key: jax.Array) -> dict:
     """Under ``task_heads``: task ``task_id``'s mean layer at PPO's init (kept where the slot already holds
@@ -320,8 +330,7 @@ def _fresh_heads(opts: HNPPOOptimizers, config: HNPPOConfig, heads: Params | Non
     if heads is None:
         heads = jax.tree_util.tree_map(lambda a: jnp.zeros((config.max_tasks,) + a.shape, a.dtype), init)
     row = jax.tree_util.tree_map(lambda new, old: jnp.where(initialized, old, new), init, _task_head(heads, task_id))
-    heads = jax.tree_util.tree_map(lambda a, r: a.at[task_id].set(r), heads, row)
-    return {"heads": heads, "head_opt_state": opts.head.init(row)}
+    return {"heads": _set_task_head(heads, task_id, row), "head_opt_state": opts.head.init(row)}
 
 
 def _penalized_entries(config: HNPPOConfig) -> jax.Array | None:
@@ -508,12 +517,8 @@ def task_params(state: HNPPOState, task_id: jax.Array | int, config: HNPPOConfig
     own log std; evaluation reads only the mean); generated or fresh critic."""
     generated = generate_params(state.theta, state.embeddings[task_id], config.hypernet_spec)
     critic = generated["critic"] if config.generated_critic else state.critic
-    actor = generated["actor"]
-    if config.own_log_std:
-        actor = {**actor, "log_std": state.log_std}
-    if config.task_heads:
-        actor = {**actor, "mean": _task_head(state.heads, task_id)}
-    return actor, critic
+    head = _task_head(state.heads, task_id) if config.task_heads else None
+    return _acting_actor(generated["actor"], state.log_std if config.own_log_std else None, head), critic
 
 
 def clip_by_joint_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
@@ -544,10 +549,7 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
     def objective(theta, embedding, critic, log_std, head, batch):
         generated = generate_params(theta, embedding, spec)
         critic_params = generated["critic"] if config.generated_critic else critic
-        actor = generated["actor"] if log_std is None else {**generated["actor"], "log_std": log_std}
-        if head is not None:
-            actor = {**actor, "mean": head}
-        return loss_fn(actor, critic_params, batch)
+        return loss_fn(_acting_actor(generated["actor"], log_std, head), critic_params, batch)
 
     def update_step(state: HNPPOState, batch: Any) -> tuple[HNPPOState, dict]:
         task_id = state.task_id
@@ -596,7 +598,7 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         if config.task_heads:
             head_update, head_opt_state = opts.head.update(g_head, state.head_opt_state, head)
             new_head = optax.apply_updates(head, head_update)
-            heads = jax.tree_util.tree_map(lambda a, r: a.at[task_id].set(r), state.heads, new_head)
+            heads = _set_task_head(state.heads, task_id, new_head)
 
         reg_grad_norm = optax.tree.norm(g_reg)
         finite = (jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(reg_loss)
