@@ -12,11 +12,14 @@ FRESH_SEEDS = (400, 500, 600)
 # A third held-out set: by H14 both sets above had informed the compact configurations (docs/DECISIONS.md,
 # "Tuning and held-out seeds"), so a hypothesis drawn from them is confirmed on seeds that no run has used.
 THIRD_SEEDS = (700, 800, 900)
+# A fourth held-out set: H15's held-out row on the third set informed H16 (docs/DECISIONS.md, "Tuning and
+# held-out seeds").
+FOURTH_SEEDS = (1000, 1100, 1200)
 
 
 def seed_group(seeds) -> str:
     """``tuning`` (all tuning seeds), ``held-out`` (none of them), ``fresh held-out`` (the second held-out
-    set's alone), ``third held-out`` (the third set's alone) or ``mixed``."""
+    set's alone), ``third held-out`` (the third set's alone), ``fourth held-out`` (the fourth set's alone) or ``mixed``."""
     seeds = set(int(s) for s in seeds)
     if seeds <= set(TUNING_SEEDS):
         return "tuning"
@@ -24,4 +27,6 @@ def seed_group(seeds) -> str:
         return "fresh held-out"
     if seeds <= set(THIRD_SEEDS):
         return "third held-out"
+    if seeds <= set(FOURTH_SEEDS):
+        return "fourth held-out"
     return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"

@@ -118,7 +118,10 @@ class HNPPOConfig:
     ``task_heads`` (paper rule): each task's actor mean layer is its own, stored per task (a multi-head
     network whose trunk the hypernetwork generates): at PPO's init (orthogonal, gain 0.01) at the task's
     start and every restart, trained by the joint clip and an Adam at ``lr``, and read by that task's policy
-    ever after; the generated mean layer is not used, so the regularizer leaves it out. Why: the compact
+    ever after; the generated mean layer is not used, so the regularizer leaves it out. A start that begins
+    at an earlier task's whole network (``previous``, ``previous-embedding``, a gate that keeps) copies that
+    task's head too, and with ``own_log_std`` keeps the log std the state acts with, so the new task acts
+    exactly as the network it starts from (docs/DECISIONS.md, H16). Why the heads: the compact
     network's drawn attempts at a push door start with the x-slide mean saturated past the action box, as
     the dense network's did before its output reset (docs/DECISIONS.md, H15).
     """
@@ -298,11 +301,17 @@ def make_optimizers(config: HNPPOConfig) -> HNPPOOptimizers:
         log_std=adam(config.lr), head=adam(config.lr))
 
 
-def _fresh_log_std(opts: HNPPOOptimizers, config: HNPPOConfig) -> dict:
-    """PPO's initial log std (0) with a new Adam state, under ``own_log_std``; None fields otherwise."""
+def _fresh_log_std(opts: HNPPOOptimizers, config: HNPPOConfig, current: jax.Array | None = None,
+                   from_source: jax.Array | bool = False) -> dict:
+    """Under ``own_log_std``: PPO's initial log std (0) with a new Adam state; None fields otherwise. With
+    ``task_heads``, a start that begins at an earlier network (``from_source``) keeps ``current``, the log
+    std the state acts with (the last trained task's: exact for a start at the previous slot), so that the
+    copy acts as the network it starts from."""
     if not config.own_log_std:
         return {"log_std": None, "log_std_opt_state": None}
     log_std = jnp.zeros((config.network.action_dim,), jnp.float32)
+    if config.task_heads and current is not None:
+        log_std = jnp.where(from_source, current, log_std)
     return {"log_std": log_std, "log_std_opt_state": opts.log_std.init(log_std)}
 
 
@@ -321,15 +330,25 @@ def _acting_actor(generated: Params, log_std: jax.Array | None, head: Params | N
 
 
 def _fresh_heads(opts: HNPPOOptimizers, config: HNPPOConfig, heads: Params | None, task_id: jax.Array,
-                 initialized: jax.Array, key: jax.Array) -> dict:
-    """Under ``task_heads``: task ``task_id``'s mean layer at PPO's init (kept where the slot already holds
-    the task, as its embedding is) with a new Adam state; None fields otherwise."""
+                 initialized: jax.Array, key: jax.Array, source_slot: jax.Array | None = None,
+                 from_source: jax.Array | bool = False) -> dict:
+    """Under ``task_heads``: task ``task_id``'s mean layer with a new Adam state; None fields otherwise.
+    The row is kept where the slot already holds the task (as its embedding is); else, where the start
+    begins at the whole network of ``source_slot`` (``from_source``), that slot's head (under
+    ``previous-shrink-perturb`` moved toward PPO's init by ``start_keep``, as the generated actor is), so
+    that the new task acts exactly as the network it starts from; else PPO's init."""
     if not config.task_heads:
         return {"heads": None, "head_opt_state": None}
     init = init_actor(key, config.network)["mean"]
     if heads is None:
         heads = jax.tree_util.tree_map(lambda a: jnp.zeros((config.max_tasks,) + a.shape, a.dtype), init)
-    row = jax.tree_util.tree_map(lambda new, old: jnp.where(initialized, old, new), init, _task_head(heads, task_id))
+    start = init
+    if source_slot is not None:
+        keep = config.start_keep if config.task_start == "previous-shrink-perturb" else 1.0
+        copied = jax.tree_util.tree_map(lambda src, new: keep * src + (1.0 - keep) * new,
+                                        _task_head(heads, source_slot), init)
+        start = jax.tree_util.tree_map(lambda c, new: jnp.where(from_source, c, new), copied, init)
+    row = jax.tree_util.tree_map(lambda new, old: jnp.where(initialized, old, new), start, _task_head(heads, task_id))
     return {"heads": _set_task_head(heads, task_id, row), "head_opt_state": opts.head.init(row)}
 
 
@@ -443,11 +462,16 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         solved = solve_chunked_head(theta, row, ppo_init_flat(jax.random.fold_in(critic_key, 2), spec), spec,
                                     config.head_ridge)
         theta = jax.tree_util.tree_map(lambda new, old: jnp.where(first, new, old), solved, theta)
+    # Whether the start begins at the source slot's whole network (its head too, under task_heads).
+    from_source = (task_id > 0) & (config.task_start != "drawn")
+    if config.task_start in COPIED_EMBEDDING_STARTS:
+        from_source = copy
     if config.task_start not in EMBEDDING_STARTS:
         if gated:
             reset_output = ~kept
         else:
             reset_output = config.task_start == "previous-output-reset"
+        from_source = from_source & ~jnp.asarray(reset_output)
         theta = _start_at_previous(theta, embeddings, targets, task_id, config,
                                    key=jax.random.fold_in(critic_key, 1), reset_output=reset_output, source=source)
     critic = None if config.generated_critic else init_critic(critic_key, config.network)
@@ -463,9 +487,9 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         theta_opt_state=_theta_opt_init(opts, theta, config),
         embedding_opt_state=opts.embedding.init(row),
         critic_opt_state=None if critic is None else opts.critic.init(critic),
-        **_fresh_log_std(opts, config),
+        **_fresh_log_std(opts, config, state.log_std, from_source),
         **_fresh_heads(opts, config, state.heads, task_id, state.embedding_initialized[task_id],
-                       jax.random.fold_in(critic_key, 3)))
+                       jax.random.fold_in(critic_key, 3), _source_slot(task_id, source), from_source))
 
 
 def _source_slot(task_id: jax.Array, source: jax.Array | int | None) -> jax.Array:

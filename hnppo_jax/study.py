@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 
 from hnppo_jax.layout import SeedLayout, is_writer, place, seed_program, to_host
-from hnppo_jax.timing import StudyClock, format_split
+from hnppo_jax.timing import StudyClock, format_split, machine_info
 
 PER_TASK_EVAL = ("current", "own")
 
@@ -794,7 +794,8 @@ class _Study:
         """Log where this process's wall time went and (writing process) keep it as timing.json: not in
         results.json, whose numbers a rerun reproduces and whose wall times it does not."""
         split = {**self.clock.split(), "tasks_done": progress.done_tasks,
-                 "resumed_after": self.resumed_after, "env_steps_per_seed": progress.env_steps}
+                 "resumed_after": self.resumed_after, "env_steps_per_seed": progress.env_steps,
+                 "machine": machine_info()}
         self.log(f"[{self.label}] time: {format_split(split)}")
         if self.writer:
             try:

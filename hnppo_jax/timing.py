@@ -11,11 +11,41 @@ splits into its compiles and the rest. Nothing here changes a number the study c
 from __future__ import annotations
 
 import contextlib
+import os
+import platform
 import time
 
 # The jax.monitoring events whose durations make up a jit's compile (trace, lower to MLIR, XLA compile).
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                   "/jax/core/compile/backend_compile_duration")
+
+
+def machine_info() -> dict:
+    """What a study ran on: the CPU model and vector extensions, core count and the numerical libraries'
+    versions. XLA's CPU code depends on the instruction set, so the same seed and config reproduce a run's
+    numbers on a machine of the same kind, not on every machine (docs/DECISIONS.md, H16)."""
+    import importlib.metadata as md
+
+    cpu, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    cpu = value.strip()
+                elif key.strip() == "flags":
+                    flags = set(value.split())
+                    break
+    except OSError:
+        pass
+    versions = {}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
+        try:
+            versions[name] = md.version(name)
+        except md.PackageNotFoundError:
+            versions[name] = None
+    return {"cpu": cpu, "vector_extensions": sorted(f for f in flags if f.startswith(("avx", "amx", "fma"))),
+            "cores": os.cpu_count(), "versions": versions}
 
 
 class StudyClock:

@@ -406,3 +406,40 @@ def test_task_heads_are_counted_in_the_footprint():
                            for argv in ([*base, "--task-heads"], base))
     assert with_heads["numbers"] - without["numbers"] == 6 * (6 * 64 + 6)
     assert with_heads["per_task"] - without["per_task"] == 6 * 64 + 6 and with_heads["compression_ratio"] < 1
+
+
+def test_a_gate_that_keeps_copies_the_head_and_log_std_and_one_that_draws_starts_fresh():
+    """Under task_heads an embedding-gated start that keeps the previous network copies its embedding, mean
+    layer and (own_log_std) the log std it acts with, so the new task acts exactly as the previous one; a
+    gate that draws gives PPO's init for both; previous-embedding copies as a keeping gate does."""
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, start_task, task_params
+
+    cfg = HNPPOConfig(generated_critic=False, hypernet_hidden=(64, 64), chunk_size=256, base_vector=True,
+                      hnet_init="bias", task_start="embedding-gated", transfer_threshold=0.9, lr=1e-2,
+                      task_heads=True, own_log_std=True)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg, transfer=0.0)
+    # stand in for a trained task 0: its own head and log std away from PPO's init
+    heads = jax.tree_util.tree_map(lambda a: a.at[0].add(0.3), state.heads)
+    state = state.replace(heads=heads, log_std=jnp.full_like(state.log_std, -0.7))
+    prev, _ = task_params(state, 0, cfg)
+    kept = start_task(state, 1, jax.random.PRNGKey(2), cfg, transfer=0.95)
+    now, _ = task_params(kept, 1, cfg)
+    for name in ("hidden_0", "mean"):
+        np.testing.assert_allclose(now[name]["weight"], prev[name]["weight"], rtol=1e-6)
+    np.testing.assert_array_equal(now["log_std"], prev["log_std"])
+    drew = start_task(state, 1, jax.random.PRNGKey(2), cfg, transfer=0.5)
+    fresh, _ = task_params(drew, 1, cfg)
+    assert float(jnp.max(jnp.abs(fresh["mean"]["bias"]))) == 0.0 and float(jnp.max(jnp.abs(fresh["log_std"]))) == 0.0
+    # (the bias init's zero head maps every embedding to the base vector, so the draw shows in the embedding)
+    np.testing.assert_array_equal(kept.embeddings[1], state.embeddings[0])
+    assert not np.allclose(drew.embeddings[1], state.embeddings[0])
+    # task 0's own row is untouched either way
+    np.testing.assert_array_equal(task_params(drew, 0, cfg)[0]["mean"]["weight"], prev["mean"]["weight"])
+    copied = dataclasses.replace(cfg, task_start="previous-embedding")
+    pe = start_task(state, 1, jax.random.PRNGKey(2), copied)
+    np.testing.assert_allclose(task_params(pe, 1, copied)[0]["mean"]["bias"], prev["mean"]["bias"])
+    # without task heads the own log std still starts at PPO's init at a copied start (H11's meaning)
+    plain = dataclasses.replace(cfg, task_heads=False)
+    s0 = start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain, transfer=0.0)
+    s0 = s0.replace(log_std=jnp.full_like(s0.log_std, -0.7))
+    assert float(jnp.max(jnp.abs(start_task(s0, 1, jax.random.PRNGKey(2), plain, transfer=0.95).log_std))) == 0.0

@@ -5,6 +5,7 @@ The six smoke studies are the session fixture ``runs`` (tests/conftest.py)."""
 import dataclasses
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -49,6 +50,9 @@ def test_smoke_results(runs, method):
     assert all(p["s"] >= 0 and 0 <= p["compile_s"] for n, p in phases.items() if n != "other")
     assert phases["chunks"]["s"] > 0 and (timing["tasks_done"], timing["resumed_after"]) == (2, None)
     assert "wall_time" not in json.dumps(timing) and "timing" not in r  # results.json keeps what a rerun repeats
+    # what it ran on: a rerun reproduces the numbers on a machine of the same kind
+    assert timing["machine"]["versions"]["jax"] == jax.__version__ and timing["machine"]["cores"] >= 1
+    assert isinstance(timing["machine"]["cpu"], str) and isinstance(timing["machine"]["vector_extensions"], list)
 
 
 def test_seeds_differ_from_one_compile(runs):
