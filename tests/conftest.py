@@ -30,7 +30,12 @@ def runs(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """A test that reads the session's smoke studies waits for all six of them: it is in the slow tier."""
+    """A test that reads the session's smoke studies waits for all six of them: it is in the slow tier, and
+    in one xdist group, so the studies run once, on one worker. Every other test is grouped by its file, so a
+    module-scoped fixture or a module's compiled function is built once (pyproject: --dist loadgroup)."""
     for item in items:
         if "runs" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.slow)
+            item.add_marker(pytest.mark.xdist_group("smoke-studies"))
+        else:
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
