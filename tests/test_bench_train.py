@@ -31,6 +31,8 @@ BAD = [
     (["--backend", "tpu"], "invalid choice"),
     (["--num-envs", "x"], "invalid int value"),
     (["--minibatches", "3"], "does not divide into 3 minibatches"),  # TrainConfig's check, via build_config
+    (["--method", "ppo", "--task-heads"], "apply to the hnppo methods"),
+    (["--preset", "cpu", "--method", "hnppo-fc", "--task-heads"], "needs update_rule='paper'"),  # HNPPOConfig, via run_cl
 ]
 
 
@@ -58,6 +60,17 @@ def test_config_is_run_cls():
         assert config.program_key() == ref.program_key()
         assert dataclasses.replace(config, updates_per_task=ref.updates_per_task) == ref
         assert peer.method == "ppo" and peer.batch_size == ref.batch_size and peer.epochs == ref.epochs
+
+
+def test_the_compact_flags_reach_the_benchmarked_config_and_not_the_ppo_peer():
+    """--own-log-std and --task-heads benchmark the configuration of the compact rows with heads
+    (docs/runs/compact-fc-base-gated-heads-*): run_cl's config for the same flags, and a plain PPO peer."""
+    flags = ["--preset", "compact-base", "--method", "hnppo-fc", "--own-log-std", "--task-heads"]
+    _, config, peer = bench_train.parse(flags)
+    ref = run_cl.build_config(run_cl.build_parser().parse_args(["--out", "x", *flags]), None)
+    assert config.hnppo.own_log_std and config.hnppo.task_heads
+    assert dataclasses.replace(config, updates_per_task=ref.updates_per_task) == ref
+    assert peer.method == "ppo"
 
 
 @pytest.mark.parametrize("num_envs,rollout,minibatches", [(128, 128, 16), (4, 16, 2), (3, 8, 4), (8, 4096, 256),

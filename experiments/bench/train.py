@@ -118,6 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HN-PPO: a chunked (compact) hypernetwork of this chunk size, under the paper rule with the "
                         "torch init, the drawn start and the paper protocol (run_cl --chunk-size)")
     p.add_argument("--hypernet-hidden", default=None, help="HN-PPO: the hypernetwork's hidden widths, e.g. 64,64")
+    p.add_argument("--own-log-std", action="store_true",
+                   help="HN-PPO, paper rule: a log std of the task's own (run_cl --own-log-std)")
+    p.add_argument("--task-heads", action="store_true",
+                   help="HN-PPO, paper rule: a stored actor mean layer per task (run_cl --task-heads)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats per figure (medians)")
     p.add_argument("--seeds", type=int, default=3, help="seeds of the vmapped run compared with 1 seed (default 3)")
     p.add_argument("--brax-steps", type=int, default=DEFAULT_BRAX_STEPS,
@@ -133,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
 HN_METHOD_NAMES = ("hnppo-fresh", "hnppo", "hnppo-fc", "hnppo-fc-beta0")
 
 
-def _run_cl_config(args, parser, method):
+def _run_cl_config(args, parser, method, peer=False):
     """The TrainConfig run_cl builds for these flags (run_cl's parser and build_config; errors via ``parser``).
 
     The budget is one chunk per task (``--updates-per-task eval_every``): the benchmark sets its own budgets,
@@ -152,6 +156,8 @@ def _run_cl_config(args, parser, method):
                      "--task-start", "drawn", "--protocol", "paper", "--lr", "2e-6", "--adam-flavor", "optax"]
         if args.hypernet_hidden:
             argv += ["--hypernet-hidden", args.hypernet_hidden]
+    if not peer:  # run_cl's own check rejects them for a method other than HN-PPO's
+        argv += ["--own-log-std"] * args.own_log_std + ["--task-heads"] * args.task_heads
     if args.update_rule is not None and method in HN_METHOD_NAMES and not args.chunk_size:
         argv += ["--update-rule", args.update_rule]
         if args.update_rule == "paper" and PRESETS[args.preset].hnppo_update_rule == "output":
@@ -198,7 +204,7 @@ def parse(argv=None):
     if args.threads < 0:
         parser.error(f"--threads must be >= 0, got {args.threads}")
     config = _run_cl_config(args, parser, args.method)
-    peer_config = _run_cl_config(args, parser, "ppo")
+    peer_config = _run_cl_config(args, parser, "ppo", peer=True)
     return args, config, peer_config
 
 
