@@ -15,11 +15,15 @@ THIRD_SEEDS = (700, 800, 900)
 # A fourth held-out set: H15's held-out row on the third set informed H16 (docs/DECISIONS.md, "Tuning and
 # held-out seeds").
 FOURTH_SEEDS = (1000, 1100, 1200)
+# A fifth held-out set: H16's held-out row on the fourth set informed H17 (docs/DECISIONS.md, "Tuning and
+# held-out seeds").
+FIFTH_SEEDS = (1300, 1400, 1500)
 
 
 def seed_group(seeds) -> str:
     """``tuning`` (all tuning seeds), ``held-out`` (none of them), ``fresh held-out`` (the second held-out
-    set's alone), ``third held-out`` (the third set's alone), ``fourth held-out`` (the fourth set's alone) or ``mixed``."""
+    set's alone), ``third held-out``, ``fourth held-out`` or ``fifth held-out`` (that set's alone) or
+    ``mixed``."""
     seeds = set(int(s) for s in seeds)
     if seeds <= set(TUNING_SEEDS):
         return "tuning"
@@ -29,4 +33,6 @@ def seed_group(seeds) -> str:
         return "third held-out"
     if seeds <= set(FOURTH_SEEDS):
         return "fourth held-out"
+    if seeds <= set(FIFTH_SEEDS):
+        return "fifth held-out"
     return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"
