@@ -35,6 +35,8 @@ class Preset:
     hnppo_chunk_size: int | None = None  # a chunked (compact) hypernetwork (hnppo_jax/hypernet.py)
     hnppo_hypernet_hidden: tuple[int, ...] | None = None
     hnppo_base_vector: bool | None = None  # a chunked network's trainable base vector (hnppo_jax/hypernet.py)
+    hnppo_own_log_std: bool | None = None  # each task's log std stored apart from the generated network
+    hnppo_task_heads: bool | None = None  # each task's mean layer stored apart from the generated network
     # HN-PPO's loss (None: the paper's, hnppo.HNPPO_LOSS): a hnppo.ppo.PPOLossConfig
     hnppo_loss: object | None = None
     # The task protocol run_cl takes when --protocol is not given (hnppo_jax.protocol.PROTOCOLS). A preset
@@ -99,10 +101,19 @@ COMPACT_BASE = dataclasses.replace(
     doc="the compact-adaptive preset with a trainable base vector beside the chunked body and the bias init "
         "(27,692 numbers for hnppo-fc, ratio 0.83); use with --method hnppo-fc.")
 
+# compact-heads: compact-base with a stored mean layer and log std per task (--own-log-std --task-heads), each
+# task begun at the previous task's network whole (previous-embedding with its head and log std copied): 30,032
+# numbers for hnppo-fc, a ratio of 0.90. The configuration of H17, the best compact row on the tuning seeds.
+# Why, and its held-out rows: docs/DECISIONS.md, "A compact hypernetwork (chunked)", H15 to H17.
+COMPACT_HEADS = dataclasses.replace(
+    COMPACT_BASE, name="compact-heads", hnppo_own_log_std=True, hnppo_task_heads=True,
+    doc="the compact-base preset with a stored mean layer and log std per task, a task begun at the previous "
+        "task's whole network (30,032 numbers for hnppo-fc, ratio 0.90); use with --method hnppo-fc.")
+
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
                eval_every=1, eval_worlds=2, episode_length=16)
 
-PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, COMPACT_BASE, SMOKE)}
+PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, COMPACT_BASE, COMPACT_HEADS, SMOKE)}
 
 CPU_COST = CPU.doc

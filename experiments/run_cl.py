@@ -285,7 +285,8 @@ def preset_hnppo_config(preset) -> "HNPPOConfig":
               "hnet_init": preset.hnppo_hnet_init, "update_rule": preset.hnppo_update_rule,
               "task_start": preset.hnppo_task_start, "loss": preset.hnppo_loss,
               "chunk_size": preset.hnppo_chunk_size, "hypernet_hidden": preset.hnppo_hypernet_hidden,
-              "base_vector": preset.hnppo_base_vector}
+              "base_vector": preset.hnppo_base_vector, "own_log_std": preset.hnppo_own_log_std,
+              "task_heads": preset.hnppo_task_heads}
     return HNPPOConfig(**{k: v for k, v in values.items() if v is not None})
 
 

@@ -320,6 +320,29 @@ def test_the_compact_base_preset_is_the_h9_runs_flags():
     assert kept["numbers"] == 27_692 and kept["compression_ratio"] < 1
 
 
+def test_the_compact_heads_preset_is_the_h17_runs_flags():
+    """--preset compact-heads with hnppo-fc is the configuration docs/runs/compact-fc-base-heads-0-5-3s (H17)
+    ran with flags on compact-base (its study.json records it): 30,032 numbers, ratio 0.90. Its flags are HN
+    fields, so a baseline under it errors on them only if passed by hand."""
+    from pathlib import Path
+
+    from hnppo_jax.footprint import kept_after_training
+    from hnppo_jax.study import study_identity, study_record
+
+    preset = _config("--method", "hnppo-fc", "--preset", "compact-heads")
+    flags = _config("--method", "hnppo-fc", "--preset", "compact-base", "--own-log-std", "--task-heads")
+    assert preset == flags and preset.hnppo.own_log_std and preset.hnppo.task_heads
+    assert preset.hnppo.task_start == "previous-embedding" and preset.hnppo.update_rule == "paper"
+    run = Path(__file__).resolve().parents[1] / "docs/runs/compact-fc-base-heads-0-5-3s"
+    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
+    mine = study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact-base"))["config"]
+    assert mine == recorded
+    kept = kept_after_training(mine, 6)
+    assert kept["numbers"] == 30_032 and kept["compression_ratio"] < 1
+    ppo = _config("--method", "ppo", "--preset", "compact-heads")  # the baselines take no HN field from it
+    assert ppo.method == "ppo" and ppo.ppo == _config("--method", "ppo", "--preset", "compact-base").ppo
+
+
 def test_named_presets_are_frozen():
     """A preset's meaning never changes under its name (a changed one gets a new name, as protocols do): the
     entries as defined, its HN-PPO fields left at None where the paper's defaults apply."""
@@ -332,7 +355,7 @@ def test_named_presets_are_frozen():
         d.pop("doc")
         return {k: v for k, v in d.items() if v is not None}
 
-    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "compact-base", "smoke"}
+    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "compact-base", "compact-heads", "smoke"}
     assert fields("paper") == {"name": "paper", "num_envs": 8, "rollout_steps": 4096,
                                "updates_per_task": (366, 366, 366, 366, 732, 732), "epochs": 10,
                                "minibatches": 256, "eval_every": 6, "eval_worlds": 100, "episode_length": 128,
@@ -354,6 +377,8 @@ def test_named_presets_are_frozen():
                                           "hnppo_task_start": "previous-embedding", "protocol": "adaptive-embedding"}
     assert fields("compact-base") == {**fields("compact-adaptive"), "name": "compact-base", "hnppo_hnet_init": "bias",
                                       "hnppo_base_vector": True}
+    assert fields("compact-heads") == {**fields("compact-base"), "name": "compact-heads", "hnppo_own_log_std": True,
+                                       "hnppo_task_heads": True}
     assert fields("smoke") == {"name": "smoke", "num_envs": 4, "rollout_steps": 16, "updates_per_task": (2,) * 6,
                                "epochs": 1, "minibatches": 2, "eval_every": 1, "eval_worlds": 2, "episode_length": 16,
                                "protocol": "paper"}
