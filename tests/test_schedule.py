@@ -336,6 +336,7 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                                          "0.9", "--restart-source", "previous", "--own-log-std",
                                                          "--task-heads"),
                   "compact-fc-base-heads-0-5-3s": ("--own-log-std", "--task-heads"),
+                  "compact-fc-base-heads-fifth-0-5-3s": ("--own-log-std", "--task-heads"),
                   "compact-fc-base-gated-heads-fourth-0-5-3s": ("--task-start", "embedding-gated",
                                                                 "--transfer-threshold", "0.9", "--restart-source",
                                                                 "previous", "--own-log-std", "--task-heads"),
@@ -371,7 +372,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-gated-heldout-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-fourth-0-5-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-heads-0-5-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-heads-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-heads-fifth-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
