@@ -348,6 +348,7 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
 
 @pytest.mark.parametrize("method, folder, preset", [("hnppo", "hnppo-alternate-0-5-3s", "cpu"), ("hnppo-fc", "hnppo-fc-window-0-5-3s", "cpu"),
                                             ("hnppo", "hnppo-heldout-0-5-3s", "cpu"), ("ppo-stored", "ppo-stored-heldout-0-5-3s", "cpu"),
+                                            ("ppo-stored", "ppo-stored-fifth-0-5-3s", "cpu"),
                                             ("hnppo-fc", "hnppo-fc-heldout-0-5-3s", "cpu"),
                                             ("ppo-finetune", "ppo-finetune-heldout-0-5-3s", "cpu"),
                                             ("ppo", "ppo-heldout-0-5-3s", "cpu"),
