@@ -301,20 +301,26 @@ def test_the_compact_adaptive_preset_is_the_h5_runs_flags():
     assert study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact"))["config"] == recorded
 
 
+def _as_recorded(config, folder, preset):
+    """(this config's study identity, the one the committed run folder's study.json records)."""
+    from pathlib import Path
+
+    from hnppo_jax.study import study_identity, study_record
+
+    run = Path(__file__).resolve().parents[1] / "docs" / "runs" / folder
+    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
+    return study_identity(study_record(config, list(range(6)), [1, 27182, 31415], preset=preset))["config"], recorded
+
+
 def test_the_compact_base_preset_is_the_h9_runs_flags():
     """--preset compact-base with hnppo-fc is the configuration docs/runs/compact-fc-base-0-5-3s ran with
     flags on compact-adaptive (its study.json records it); its footprint stays below six actors."""
-    from pathlib import Path
-
     from hnppo_jax.footprint import kept_after_training
-    from hnppo_jax.study import study_identity, study_record
 
     preset = _config("--method", "hnppo-fc", "--preset", "compact-base")
     flags = _config("--method", "hnppo-fc", "--preset", "compact-adaptive", "--base-vector", "--hnet-init", "bias")
     assert preset == flags and preset.hnppo.base_vector and preset.hnppo.hnet_init == "bias"
-    run = Path(__file__).resolve().parents[1] / "docs/runs/compact-fc-base-0-5-3s"
-    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
-    mine = study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact-adaptive"))["config"]
+    mine, recorded = _as_recorded(preset, "compact-fc-base-0-5-3s", "compact-adaptive")
     assert mine == recorded
     kept = kept_after_training(mine, 6)
     assert kept["numbers"] == 27_692 and kept["compression_ratio"] < 1
@@ -323,19 +329,14 @@ def test_the_compact_base_preset_is_the_h9_runs_flags():
 def test_the_compact_heads_preset_is_the_h17_runs_flags():
     """--preset compact-heads with hnppo-fc is the configuration docs/runs/compact-fc-base-heads-0-5-3s (H17)
     ran with flags on compact-base (its study.json records it): 30,032 numbers, ratio 0.90. Its flags are HN
-    fields, so a baseline under it errors on them only if passed by hand."""
-    from pathlib import Path
-
+    fields: a baseline under the preset takes none of them."""
     from hnppo_jax.footprint import kept_after_training
-    from hnppo_jax.study import study_identity, study_record
 
     preset = _config("--method", "hnppo-fc", "--preset", "compact-heads")
     flags = _config("--method", "hnppo-fc", "--preset", "compact-base", "--own-log-std", "--task-heads")
     assert preset == flags and preset.hnppo.own_log_std and preset.hnppo.task_heads
     assert preset.hnppo.task_start == "previous-embedding" and preset.hnppo.update_rule == "paper"
-    run = Path(__file__).resolve().parents[1] / "docs/runs/compact-fc-base-heads-0-5-3s"
-    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
-    mine = study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact-base"))["config"]
+    mine, recorded = _as_recorded(preset, "compact-fc-base-heads-0-5-3s", "compact-base")
     assert mine == recorded
     kept = kept_after_training(mine, 6)
     assert kept["numbers"] == 30_032 and kept["compression_ratio"] < 1
