@@ -285,22 +285,6 @@ def test_the_compact_preset_is_the_compact_runs_flags():
     assert dataclasses.replace(ppo, hnppo=ppo_cpu.hnppo) == ppo_cpu  # the baselines: the cpu preset's, paper protocol
 
 
-def test_the_compact_adaptive_preset_is_the_h5_runs_flags():
-    """--preset compact-adaptive with hnppo-fc is the configuration docs/runs/compact-fc-adaptive-0-5-3s ran
-    with flags on the compact preset (its study.json records it)."""
-    from pathlib import Path
-
-    from hnppo_jax.study import study_identity, study_record
-
-    preset = _config("--method", "hnppo-fc", "--preset", "compact-adaptive")
-    flags = _config("--method", "hnppo-fc", "--preset", "compact", "--task-start", "previous-embedding",
-                    "--protocol", "adaptive-embedding")
-    assert preset == flags and preset.protocol.name == "adaptive-embedding"
-    run = Path(__file__).resolve().parents[1] / "docs/runs/compact-fc-adaptive-0-5-3s"
-    recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
-    assert study_identity(study_record(preset, list(range(6)), [1, 27182, 31415], preset="compact"))["config"] == recorded
-
-
 def _as_recorded(config, folder, preset):
     """(this config's study identity, the one the committed run folder's study.json records)."""
     from pathlib import Path
@@ -310,6 +294,17 @@ def _as_recorded(config, folder, preset):
     run = Path(__file__).resolve().parents[1] / "docs" / "runs" / folder
     recorded = study_identity(json.loads((run / "study.json").read_text()))["config"]
     return study_identity(study_record(config, list(range(6)), [1, 27182, 31415], preset=preset))["config"], recorded
+
+
+def test_the_compact_adaptive_preset_is_the_h5_runs_flags():
+    """--preset compact-adaptive with hnppo-fc is the configuration docs/runs/compact-fc-adaptive-0-5-3s ran
+    with flags on the compact preset (its study.json records it)."""
+    preset = _config("--method", "hnppo-fc", "--preset", "compact-adaptive")
+    flags = _config("--method", "hnppo-fc", "--preset", "compact", "--task-start", "previous-embedding",
+                    "--protocol", "adaptive-embedding")
+    assert preset == flags and preset.protocol.name == "adaptive-embedding"
+    mine, recorded = _as_recorded(preset, "compact-fc-adaptive-0-5-3s", "compact")
+    assert mine == recorded
 
 
 def test_the_compact_base_preset_is_the_h9_runs_flags():
