@@ -399,6 +399,17 @@ def protocol_tables(runs: list[dict]) -> list[str]:
     return lines
 
 
+def configuration_key(r: dict) -> tuple:
+    """What makes two runs one configuration: method, preset and config, the config read through the
+    current dataclasses (:func:`hnppo_jax.study.study_identity`), so that a run recorded before a field
+    existed pools with a run that has the field at its default. The label and the protocol follow from
+    these (run_label, run_protocol), so runs of one key share them too."""
+    from hnppo_jax.study import study_identity
+
+    config = study_identity({"method": r["method"], "config": r.get("config") or {}})["config"]
+    return r["method"], r.get("preset"), json.dumps(config, sort_keys=True)
+
+
 def pooled_held_out(runs: list[dict]) -> list[dict]:
     """Runs of one configuration on several held-out seed sets, pooled: where two or more six-task runs
     share method, preset, config and protocol, use no tuning seed and have disjoint seeds, their per-seed
@@ -408,14 +419,10 @@ def pooled_held_out(runs: list[dict]) -> list[dict]:
     from experiments.seeds import TUNING_SEEDS
     from hnppo_jax.metrics import interval_estimates
 
-    # The label and the protocol follow from these (run_label, run_protocol), so members share them too.
-    def key(r):
-        return r["method"], r.get("preset"), json.dumps(r.get("config") or {}, sort_keys=True)
-
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
         if len(r["tasks"]) == 6 and not set(r["seeds"]) & set(TUNING_SEEDS):
-            groups.setdefault(key(r), []).append(r)
+            groups.setdefault(configuration_key(r), []).append(r)
     pooled = []
     for members in groups.values():
         seeds = [s for r in members for s in r["seeds"]]
@@ -445,6 +452,56 @@ def pooled_table(runs: list[dict]) -> list[str]:
         lines.append(f"| {p['label']} | {p['protocol']} | {', '.join(f'`{f}`' for f in p['folders'])} | "
                      f"{','.join(map(str, p['seeds']))} | {_iqm_cell(a)} | {a['mean']:.3f} +- {a['sem']:.3f} | "
                      f"{_iqm_cell(rem)} | {rem['mean']:.3f} +- {rem['sem']:.3f} |")
+    return lines
+
+
+def paired_side(runs: list[dict]) -> dict:
+    """One side of a paired comparison: the six-task runs of one configuration (the pooling key of
+    :func:`pooled_held_out`) on disjoint seeds, as ``{"label", "folders", "accuracy": {seed: A},
+    "remembering": {seed: REM}}``. Raises ValueError on a side that mixes configurations, shorter studies or
+    repeats a seed, since its per-seed values would then not be one configuration's."""
+    if not runs:
+        raise ValueError("a paired side needs at least one run folder")
+    if len({configuration_key(r) for r in runs}) > 1:
+        raise ValueError("a paired side pools runs of one configuration only; "
+                         f"{', '.join(r['folder'] for r in runs)} differ in method, preset or config")
+    short = [r["folder"] for r in runs if len(r["tasks"]) != 6]
+    if short:
+        raise ValueError(f"a paired side reads six-task studies only; {', '.join(short)} ran other tasks")
+    seeds = [s for r in runs for s in r["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"a paired side's runs repeat a seed ({seeds}); a rerun is not a second sample")
+    per_seed = [(s, d) for r in runs for s, d in zip(r["seeds"], r["metrics"]["per_seed"])]
+    return {"label": runs[0]["label"], "folders": [r["folder"] for r in runs],
+            "accuracy": {s: d["accuracy"] for s, d in per_seed},
+            "remembering": {s: d["remembering"] for s, d in per_seed}}
+
+
+def paired_table(pairs: list[tuple[list[dict], list[dict]]]) -> list[str]:
+    """Per-seed differences (left - right) of A and REM between two configurations on the same seeds, each
+    an IQM with its 95% bootstrap interval (:func:`hnppo_jax.metrics.paired_difference`). A row says one
+    side is ahead only where the interval of A's difference excludes 0."""
+    from hnppo_jax.metrics import paired_difference
+
+    if not pairs:
+        return []
+    lines = ["", "## Paired differences on shared seeds", "",
+             "Each row: two configurations on the same seeds, the difference left - right per seed, and its "
+             "IQM with the 95% bootstrap interval. A side is ahead only where A's interval excludes 0; "
+             "otherwise the two are not separated at that many seeds.", "",
+             "| left | right | seeds | A: left - right per seed | A difference: IQM [95% CI] | REM difference: "
+             "IQM [95% CI] | reading |", "|---|---|---|---|---|---|---|"]
+    for left_runs, right_runs in pairs:
+        left, right = paired_side(left_runs), paired_side(right_runs)
+        a = paired_difference(left["accuracy"], right["accuracy"])
+        rem = paired_difference(left["remembering"], right["remembering"])
+        reading = (f"{left['label'] if a['low'] > 0 else right['label']} ahead" if a["separated"]
+                   else f"not separated at {a['n']} seeds")
+        side = lambda s: f"{s['label']} (" + ", ".join(f"`{f}`" for f in s["folders"]) + ")"  # noqa: E731
+        lines.append(f"| {side(left)} | {side(right)} | {','.join(map(str, a['seeds']))} | "
+                     + " / ".join(f"{d:+.3f}" for d in a["differences"])
+                     + f" | {a['iqm']:+.3f} [{a['low']:+.3f}, {a['high']:+.3f}] | "
+                     f"{rem['iqm']:+.3f} [{rem['low']:+.3f}, {rem['high']:+.3f}] | {reading} |")
     return lines
 
 
@@ -497,8 +554,10 @@ def _fmt(x, digits=2):
 
 
 def render(runs: list[dict], title: str = "Results", notes: str | None = None, command: str | None = None,
-           images: list[tuple[str, str]] | None = None) -> str:
-    """The page. ``images``: ``(caption, relative path)`` pairs embedded after the run list."""
+           images: list[tuple[str, str]] | None = None,
+           pairs: list[tuple[list[dict], list[dict]]] | None = None) -> str:
+    """The page. ``images``: ``(caption, relative path)`` pairs embedded after the run list; ``pairs``:
+    (left runs, right runs) for the paired table."""
     from experiments.seeds import seed_group
 
     command = command or "python -m experiments.report " + " ".join(r["folder"] for r in runs)
@@ -511,6 +570,7 @@ def render(runs: list[dict], title: str = "Results", notes: str | None = None, c
                      f"{optimizer_summary(r)} | {r['env_steps']:,} | {r['wall_time_s'] / 60:.1f} min |")
     lines += protocol_tables(runs)
     lines += pooled_table(runs)
+    lines += paired_table(pairs or [])
     lines += hypernetwork_over_storage(runs)
     for caption, path in images or []:
         lines += ["", f"![{caption}]({path})"]
@@ -620,6 +680,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--title", default="Results", help="the page's heading (default: Results)")
     p.add_argument("--notes", type=Path, default=None,
                    help="a markdown file appended after the generated tables (hand-written reading of them)")
+    p.add_argument("--paired", nargs=2, action="append", default=[], metavar=("LEFT", "RIGHT"),
+                   help="compare two configurations seed by seed: LEFT and RIGHT are comma-separated run folders "
+                        "(one configuration a side, pooled over disjoint seeds; both sides on the same seeds). "
+                        "Repeatable")
     return p
 
 
@@ -634,10 +698,22 @@ def main(argv=None):
             p.error(f"--notes {args.notes} not found")
         notes = args.notes.read_text()
     runs = [load_run(folder) for folder in args.runs]
+    loaded = {r["folder"]: r for r in runs}
+    pairs = []
+    for left, right in args.paired:  # every pair checked before anything is written
+        sides = [[loaded.get(str(Path(f))) or load_run(Path(f)) for f in side.split(",") if f]
+                 for side in (left, right)]
+        try:
+            paired_table([tuple(sides)])
+        except ValueError as exc:
+            p.error(f"--paired {left} {right}: {exc}")
+        pairs.append(tuple(sides))
     command = "python -m experiments.report " + " ".join(str(f) for f in args.runs)
     for flag, value in (("--out", args.out), ("--plot", args.plot), ("--notes", args.notes)):
         if value is not None:
             command += f" {flag} {value}"
+    for left, right in args.paired:
+        command += f" --paired {left} {right}"
     if args.title != "Results":
         command += f" --title {shlex.quote(args.title)}"
     images = None
@@ -648,7 +724,7 @@ def main(argv=None):
         rel = lambda p: os.path.relpath(p.resolve(), here)  # noqa: E731
         images = [("Learning curves: eval success per task, mean +- SEM over seeds", rel(args.plot)),
                   ("R matrices (mean over seeds)", rel(r_matrix_path(args.plot)))]
-    text = render(runs, title=args.title, notes=notes, command=command, images=images)
+    text = render(runs, title=args.title, notes=notes, command=command, images=images, pairs=pairs)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)

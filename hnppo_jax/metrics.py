@@ -125,3 +125,21 @@ def interval_estimates(values: Sequence[float], reps: int = 2000, seed: int = 0)
     return {"iqm": float(point["x"][0]), "low": float(ci["x"][0][0]), "high": float(ci["x"][1][0]),
             "mean": float(scores.mean()), "sem": float(scores.std(ddof=0) / np.sqrt(scores.shape[0])),
             "n": int(scores.shape[0])}
+
+
+def paired_difference(left: dict, right: dict, reps: int = 2000, seed: int = 0) -> dict:
+    """Two configurations compared seed by seed: ``left`` and ``right`` map each seed to a per-seed value
+    (A, say) on the same seeds, and the differences ``left[s] - right[s]`` get :func:`interval_estimates`.
+    A seed's worlds and draws are shared by both runs, so pairing removes the seed-to-seed spread that
+    separate rows carry (most of it, on the door benchmark, which lever-pull doors a seed opens at all).
+    Returns the estimates plus ``"seeds"`` (sorted), ``"differences"`` and ``"separated"`` (the interval
+    excludes 0)."""
+    if set(left) != set(right):
+        raise ValueError(f"paired_difference needs the same seeds on both sides: only left {sorted(set(left) - set(right))},"
+                         f" only right {sorted(set(right) - set(left))}")
+    if len(left) < 2:
+        raise ValueError(f"paired_difference needs at least two shared seeds, got {sorted(left)}")
+    seeds = sorted(left)
+    diffs = [float(left[s]) - float(right[s]) for s in seeds]
+    est = interval_estimates(diffs, reps=reps, seed=seed)
+    return {**est, "seeds": seeds, "differences": diffs, "separated": bool(est["low"] > 0 or est["high"] < 0)}

@@ -64,3 +64,24 @@ def test_aggregate_mean_and_sem():
         aggregate_metrics([])
     with pytest.raises(ValueError, match="keys"):
         aggregate_metrics([{"accuracy": 1.0}, {"remembering": 1.0}])
+
+
+def test_paired_difference_pairs_seeds_and_says_when_the_interval_excludes_zero():
+    from hnppo_jax.metrics import interval_estimates, paired_difference
+
+    left = {1300: 0.6, 1400: 0.7, 1500: 0.99}
+    right = {1500: 0.98, 1300: 0.9, 1400: 0.8}  # another order: pairing is by seed, not by position
+    d = paired_difference(left, right)
+    assert d["seeds"] == [1300, 1400, 1500]
+    assert d["differences"] == pytest.approx([-0.3, -0.1, 0.01])
+    assert {k: d[k] for k in ("iqm", "low", "high", "mean", "sem", "n")} == interval_estimates(d["differences"])
+    assert d["low"] < 0 < d["high"] and not d["separated"]  # one seed the other way: not separated
+    ahead = paired_difference({1: 0.9, 2: 0.8, 3: 0.95}, {1: 0.5, 2: 0.6, 3: 0.7})
+    assert ahead["separated"] and ahead["low"] > 0
+    assert paired_difference({1: 0.5, 2: 0.6}, {1: 0.9, 2: 0.8})["separated"]  # behind counts too
+    with pytest.raises(ValueError, match="only left \\[3\\], only right \\[4\\]"):
+        paired_difference({1: 0.5, 2: 0.5, 3: 0.5}, {1: 0.5, 2: 0.5, 4: 0.5})
+    with pytest.raises(ValueError, match="at least two shared seeds"):
+        paired_difference({1: 0.5}, {1: 0.4})
+    with pytest.raises(ValueError, match="finite"):
+        paired_difference({1: 0.5, 2: float("nan")}, {1: 0.4, 2: 0.4})

@@ -256,3 +256,58 @@ def test_held_out_sets_of_one_configuration_are_pooled_and_nothing_else_is():
     assert pooled_held_out([first, run("e", (400, 500, 600), (1, 1, 1), beta=0.5)]) == []  # another config
     assert pooled_held_out([first, run("f", (400, 500, 600), (1, 1, 1), tasks=range(3))]) == []
     assert pooled_table([first]) == []
+
+
+def _six_task_folder(tmp_path, name, method, seeds, accuracy, drop_hnppo=()):
+    """A results.json whose seed s has A = accuracy[i] and REM 1 (the lower triangle at that value), with
+    the config of a committed ppo-stored study; ``drop_hnppo`` removes fields as a record from before them."""
+    from pathlib import Path
+
+    config = json.loads((Path(__file__).parents[1] / "docs/runs/ppo-stored-fifth-0-5-3s/results.json").read_text())["config"]
+    for field in drop_hnppo:
+        del config["hnppo"][field]
+    folder = tmp_path / name
+    folder.mkdir()
+    matrices = [np.tril(np.full((6, 6), a)).tolist() for a in accuracy]
+    (folder / "results.json").write_text(json.dumps({
+        "method": method, "tasks": list(range(6)), "seeds": list(seeds), "preset": "cpu", "config": config,
+        "accuracy_matrix": matrices, "env_steps": 1, "wall_time_s": 60.0}))
+    return str(folder)
+
+
+def test_paired_differences_read_two_configurations_seed_by_seed_and_refuse_mismatched_sides(tmp_path, capsys):
+    """--paired pools each side over disjoint seeds (an older record with fewer config fields pools with a
+    newer one), pairs the sides by seed, and refuses sides that cannot be paired before writing anything."""
+    from experiments.report import main, paired_side
+
+    stored_a = _six_task_folder(tmp_path, "stored-a", "ppo-stored", (1000, 1100, 1200), (0.9, 0.8, 0.99))
+    stored_b = _six_task_folder(tmp_path, "stored-b", "ppo-stored", (1300, 1400, 1500), (0.7, 0.85, 0.99),
+                                drop_hnppo=("own_log_std", "task_heads"))
+    tuned_a = _six_task_folder(tmp_path, "tuned-a", "ppo-finetune", (1000, 1100, 1200), (0.5, 0.5, 0.6))
+    tuned_b = _six_task_folder(tmp_path, "tuned-b", "ppo-finetune", (1300, 1400, 1500), (0.6, 0.4, 0.5))
+    out = tmp_path / "page.md"
+    main([stored_a, tuned_a, "--paired", f"{stored_a},{stored_b}", f"{tuned_a},{tuned_b}", "--out", str(out)])
+    text = out.read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| ppo-stored (`"))
+    assert "1000,1100,1200,1300,1400,1500" in row and "+0.400 / +0.300 / +0.390 / +0.100 / +0.450 / +0.490" in row
+    assert row.endswith("| ppo-stored ahead |") and "--paired" in text.splitlines()[2]
+    side = paired_side([json.loads((tmp_path / "stored-a" / "results.json").read_text()) | {"folder": "a",
+                        "label": "ppo-stored", "metrics": {"per_seed": [{"accuracy": 1, "remembering": 1}] * 3}}])
+    assert side["accuracy"] == {1000: 1, 1100: 1, 1200: 1}
+
+    def refused(*pair):
+        target = tmp_path / "refused.md"
+        with pytest.raises(SystemExit) as exit_:
+            main([stored_a, "--paired", *pair, "--out", str(target)])
+        assert not target.exists()
+        return capsys.readouterr().err + str(exit_.value.code)
+
+    assert "same seeds on both sides" in refused(stored_a, tuned_b)
+    assert "one configuration only" in refused(f"{stored_a},{tuned_b}", f"{tuned_a},{stored_b}")
+    assert "repeat a seed" in refused(f"{stored_a},{stored_a}", f"{tuned_a},{tuned_a}")
+    short = tmp_path / "short"
+    short.mkdir()
+    (short / "results.json").write_text(json.dumps({**json.loads((tmp_path / "tuned-a" / "results.json").read_text()),
+                                                    "tasks": [0, 1], "accuracy_matrix": [[[1, 0], [1, 1]]] * 3}))
+    assert "six-task studies only" in refused(stored_a, str(short))
+    assert "nowhere/results.json not found" in refused(stored_a, str(tmp_path / "nowhere"))
