@@ -1,6 +1,8 @@
 """experiments.bench.env's pieces: the CPU backend's limits and its per-step profile, on a tiny batch."""
 
+import json
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +10,7 @@ import numpy as np
 
 from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
 from experiments.bench import env as bench_env
+from hnppo_jax.timing import machine_info
 
 
 def test_profile_splits_a_step_and_leaves_the_physics_as_it_was():
@@ -86,6 +89,7 @@ def test_rollout_step_profile_times_every_piece_with_and_without_the_physics(cap
     sync = out["world_sync_ms_per_step"]
     assert set(sync) == set(rollout_step.PIECES) and all(math.isfinite(v) and v > 0 for v in sync.values())
     assert json_last_line(capsys.readouterr().out) == out
+    assert out["machine"] == json.loads(json.dumps(machine_info()))  # the figure names its machine
     with pytest.raises(SystemExit):
         rollout_step.main(["--steps", "0"])
     assert "--steps must be positive" in capsys.readouterr().err
@@ -107,6 +111,7 @@ def test_world_writes_bench_times_both_ways_on_identical_models(capsys):
     assert all(v > 0 for v in out["ms_per_world"].values())
     assert out["ms_per_policy_step"]["batch"] == pytest.approx(out["ms_per_world"]["batch"] * 6 / 3, rel=1e-3)
     assert json_last_line(capsys.readouterr().out) == out
+    assert out["machine"]["cores"] == os.cpu_count() and "jax" in out["machine"]["versions"]
     with pytest.raises(SystemExit):
         world_writes.main(["--batch", "0"])
     assert "--batch must be positive" in capsys.readouterr().err

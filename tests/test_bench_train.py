@@ -13,6 +13,7 @@ import pytest
 
 from experiments import run_cl
 from experiments.bench import train as bench_train
+from hnppo_jax.timing import machine_info
 
 TINY = ["--preset", "smoke", "--method", "ppo", "--repeats", "1", "--no-brax"]
 
@@ -109,6 +110,7 @@ def test_tiny_end_to_end(capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     out = json.loads(lines[-1])  # the last line is the JSON object
     assert out == json.loads(json.dumps(result))
+    assert out["machine"] == json.loads(json.dumps(machine_info()))  # the figure names its machine
     assert len(lines) > 5  # human-readable lines before it
     for k in REQUIRED + POSITIVE + bench_train.PEER_KEYS:
         assert k in out, k

@@ -36,6 +36,8 @@ import os
 import statistics
 import time
 
+from hnppo_jax.timing import machine_info
+
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -99,6 +101,7 @@ def main(argv=None):
           flush=True)
     print(json.dumps({
         "device": jax.devices()[0].device_kind,
+        "machine": machine_info(),
         "batch": args.train_batch,
         "mjx_policy_steps_per_s": round(r["mjx"], 1),
         "mujoco_c_policy_steps_per_s": round(r["c"], 1),

@@ -31,6 +31,7 @@ import statistics
 import time
 
 from experiments.cli_types import int_at_least
+from hnppo_jax.timing import machine_info
 
 PIECES = ("env_step", "auto_reset", "rollout")
 CARRIED = ("auto_reset", "rollout")  # their output state is the next call's input
@@ -47,6 +48,7 @@ def main(argv=None):
     for key in PIECES:
         print(f"{key:>10}: {out['ms_per_step'][key]:.3f} ms per step "
               f"(JAX side alone {out['ms_per_step']['jax_' + key]:.3f} ms)")
+    out["machine"] = machine_info()  # a figure names the machine that printed it
     print(json.dumps(out), flush=True)
     return out
 

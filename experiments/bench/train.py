@@ -79,6 +79,7 @@ import time
 
 from experiments import run_cl
 from hnppo_jax import study as study_lib
+from hnppo_jax.timing import machine_info
 from experiments.presets import PRESETS
 
 NUM_TASKS = 6
@@ -922,6 +923,7 @@ def run(args, config, peer_config, log=print) -> dict:
     out["targets"] = {k: {"target": f"{op} {v}", "met": None if out[k] is None else
                           bool(out[k] >= v if op == ">=" else out[k] <= v)} for k, (op, v) in TARGETS.items()}
     out["bench_wall_s"] = _r(time.perf_counter() - t0, 1)
+    out["machine"] = machine_info()  # a figure names the machine that printed it
     log(f"train {out['train_policy_steps_per_s']} vs env {out['env_policy_steps_per_s']} policy steps/s "
         f"(ratio {out['train_over_env']}); compiles for six tasks {out['compiles_for_six_tasks']} "
         f"({out['compile_s']} s); task 5 / task 0 update {out['update_cost_task5_over_task0']}; "

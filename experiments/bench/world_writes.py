@@ -21,6 +21,7 @@ import statistics
 import time
 
 from experiments.cli_types import int_at_least
+from hnppo_jax.timing import machine_info
 
 
 def main(argv=None):
@@ -33,6 +34,7 @@ def main(argv=None):
     for way in ("per_world", "batch"):
         print(f"{way:>9}: {out['ms_per_world'][way]:.4f} ms per world, "
               f"{out['ms_per_policy_step'][way]:.4f} ms per policy step")
+    out["machine"] = machine_info()  # a figure names the machine that printed it
     print(json.dumps(out), flush=True)
     return out
 
