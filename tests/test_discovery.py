@@ -21,6 +21,11 @@ def test_attempts_split_at_restarts_and_found_counts_from_each_attempts_start():
     assert [(a["seed"], a["attempt"], a["chunks"], a["found"]) for a in got] == [
         (0, 0, 2, None), (0, 1, 4, 2), (1, 0, 6, 3), (2, 0, 6, 1)]
     assert discovery.attempts(r, (3,)) == []  # another task
+    assert discovery.by_attempt(got) == [
+        {"attempt": 0, "attempts": 3, "transfers": 1, "found_later": 1, "never": 1, "found_fraction": 2 / 3},
+        {"attempt": 1, "attempts": 1, "transfers": 0, "found_later": 1, "never": 0, "found_fraction": 1.0}]
+    later = [{"attempt": k, "found": None} for k in (3, 4, 7)] + [{"attempt": 2, "found": 1}]
+    assert [(r["attempt"], r["attempts"], r["never"]) for r in discovery.by_attempt(later)] == [(2, 1, 0), ("3+", 3, 3)]
 
 
 def test_hazard_leaves_out_transfers_and_attempts_too_short_for_a_window():
@@ -39,7 +44,8 @@ def test_cli_on_run_folders(tmp_path, capsys):
     summary = discovery.main([str(run), "--window", "3", "--out", str(out)])
     assert summary["found_later"] == 1 and summary["hazard"][0]["hazard"] == 0.5
     assert json.loads(out.read_text())["attempts"][0]["found"] == 3
-    assert "| 1-3 | 2 | 1 | 0.50 |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| 1-3 | 2 | 1 | 0.50 |" in printed and "| 0 | 2 | 0 | 1 | 1 | 0.50 |" in printed
     for bad, message in ((["--level", "0"], "--level"), (["--window", "0"], "--window")):
         with pytest.raises(SystemExit):
             discovery.main([str(run), *bad])

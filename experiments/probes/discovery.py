@@ -18,6 +18,12 @@ each attempt (restart where every chunk 1..F of its training success is below ``
 door it would have cut off, and how many that never did it would have restarted (and the chunks that
 saves). Why: the cpu preset's first check comes after chunk 6, and a push door whose first attempt stalls
 spends those 6 chunks before the reset.
+
+The second table splits the attempts by their index in the task (0: the task's own start; 1, 2: the first
+and second restart; 3+: later ones), because the protocol begins each index at another start (adaptive:
+restart 1 at the previous network with its output reset, later ones at earlier networks). Restarts run only
+where the attempts before them failed, so a lower rate at a restart mixes its start with the harder
+seed-task pairs that reach it.
 """
 
 from __future__ import annotations
@@ -63,6 +69,21 @@ def hazard(items: list[dict], window: int) -> list[dict]:
             continue
         rows.append({"chunks": f"{lo}-{hi}", "at_risk": len(at_risk), "found": len(found),
                      "hazard": len(found) / len(at_risk)})
+    return rows
+
+
+def by_attempt(items: list[dict]) -> list[dict]:
+    """Per attempt index (0, 1, 2, then "3+" together): attempts, transfers, found later, never, and the
+    fraction found (transfers included)."""
+    rows = []
+    for index in (0, 1, 2, "3+"):
+        group = [a for a in items if (a["attempt"] >= 3 if index == "3+" else a["attempt"] == index)]
+        if not group:
+            continue
+        transfers = sum(a["found"] == 1 for a in group)
+        later = sum(a["found"] not in (None, 1) for a in group)
+        rows.append({"attempt": index, "attempts": len(group), "transfers": transfers, "found_later": later,
+                     "never": len(group) - transfers - later, "found_fraction": (transfers + later) / len(group)})
     return rows
 
 
@@ -114,8 +135,13 @@ def main(argv=None) -> dict:
     print("| chunks | at risk | found | hazard |\n|---|---|---|---|")
     for row in rows:
         print(f"| {row['chunks']} | {row['at_risk']} | {row['found']} | {row['hazard']:.2f} |")
+    split = by_attempt(items)
+    print("| attempt | attempts | transfers | found later | never | found |\n|---|---|---|---|---|---|")
+    for row in split:
+        print(f"| {row['attempt']} | {row['attempts']} | {row['transfers']} | {row['found_later']} | {row['never']} | "
+              f"{row['found_fraction']:.2f} |")
     summary = {"tasks": list(args.tasks), "level": args.level, "window": args.window, "attempts": items,
-               "transfers": transfers, "found_later": found, "hazard": rows}
+               "transfers": transfers, "found_later": found, "hazard": rows, "by_attempt": split}
     if args.check_at is not None:
         try:
             check = early_check(items, args.check_at, args.check_below)
