@@ -481,7 +481,7 @@ def paired_table(pairs: list[tuple[list[dict], list[dict]]]) -> list[str]:
     """Per-seed differences (left - right) of A and REM between two configurations on the same seeds, each
     an IQM with its 95% bootstrap interval (:func:`hnppo_jax.metrics.paired_difference`). A row says one
     side is ahead only where the interval of A's difference excludes 0."""
-    from hnppo_jax.metrics import paired_difference
+    from hnppo_jax.metrics import interval_estimates, paired_difference
 
     if not pairs:
         return []
@@ -489,8 +489,9 @@ def paired_table(pairs: list[tuple[list[dict], list[dict]]]) -> list[str]:
              "Each row: two configurations on the same seeds, the difference left - right per seed, and its "
              "IQM with the 95% bootstrap interval. A side is ahead only where A's interval excludes 0; "
              "otherwise the two are not separated at that many seeds.", "",
-             "| left | right | seeds | A: left - right per seed | A difference: IQM [95% CI] | REM difference: "
-             "IQM [95% CI] | reading |", "|---|---|---|---|---|---|---|"]
+             "| left | right | seeds | left A: IQM [95% CI] | right A: IQM [95% CI] | A: left - right per seed | "
+             "A difference: IQM [95% CI] | REM difference: IQM [95% CI] | reading |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for left_runs, right_runs in pairs:
         left, right = paired_side(left_runs), paired_side(right_runs)
         a = paired_difference(left["accuracy"], right["accuracy"])
@@ -498,8 +499,9 @@ def paired_table(pairs: list[tuple[list[dict], list[dict]]]) -> list[str]:
         reading = (f"{left['label'] if a['low'] > 0 else right['label']} ahead" if a["separated"]
                    else f"not separated at {a['n']} seeds")
         side = lambda s: f"{s['label']} (" + ", ".join(f"`{f}`" for f in s["folders"]) + ")"  # noqa: E731
-        lines.append(f"| {side(left)} | {side(right)} | {','.join(map(str, a['seeds']))} | "
-                     + " / ".join(f"{d:+.3f}" for d in a["differences"])
+        on_seeds = lambda s: _iqm_cell(interval_estimates([s["accuracy"][k] for k in a["seeds"]]))  # noqa: E731
+        lines.append(f"| {side(left)} | {side(right)} | {','.join(map(str, a['seeds']))} | {on_seeds(left)} | "
+                     f"{on_seeds(right)} | " + " / ".join(f"{d:+.3f}" for d in a["differences"])
                      + f" | {a['iqm']:+.3f} [{a['low']:+.3f}, {a['high']:+.3f}] | "
                      f"{rem['iqm']:+.3f} [{rem['low']:+.3f}, {rem['high']:+.3f}] | {reading} |")
     return lines

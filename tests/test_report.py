@@ -278,7 +278,10 @@ def _six_task_folder(tmp_path, name, method, seeds, accuracy, drop_hnppo=()):
 def test_paired_differences_read_two_configurations_seed_by_seed_and_refuse_mismatched_sides(tmp_path, capsys):
     """--paired pools each side over disjoint seeds (an older record with fewer config fields pools with a
     newer one), pairs the sides by seed, and refuses sides that cannot be paired before writing anything."""
-    from experiments.report import main, paired_side
+    from pathlib import Path
+
+    from experiments.report import load_run, main, paired_side
+    from hnppo_jax.metrics import interval_estimates
 
     stored_a = _six_task_folder(tmp_path, "stored-a", "ppo-stored", (1000, 1100, 1200), (0.9, 0.8, 0.99))
     stored_b = _six_task_folder(tmp_path, "stored-b", "ppo-stored", (1300, 1400, 1500), (0.7, 0.85, 0.99),
@@ -290,6 +293,11 @@ def test_paired_differences_read_two_configurations_seed_by_seed_and_refuse_mism
     text = out.read_text()
     row = next(line for line in text.splitlines() if line.startswith("| ppo-stored (`"))
     assert "1000,1100,1200,1300,1400,1500" in row and "+0.400 / +0.300 / +0.390 / +0.100 / +0.450 / +0.490" in row
+    def own_a(*folders):  # each side's own A on the shared seeds, as the report reads it
+        return interval_estimates([d["accuracy"] for f in folders for d in load_run(Path(f))["metrics"]["per_seed"]])
+
+    stored, tuned = own_a(stored_a, stored_b), own_a(tuned_a, tuned_b)
+    assert f"| {stored['iqm']:.3f} [{stored['low']:.3f}, {stored['high']:.3f}] | {tuned['iqm']:.3f} [" in row
     assert row.endswith("| ppo-stored ahead |") and "--paired" in text.splitlines()[2]
     side = paired_side([json.loads((tmp_path / "stored-a" / "results.json").read_text()) | {"folder": "a",
                         "label": "ppo-stored", "metrics": {"per_seed": [{"accuracy": 1, "remembering": 1}] * 3}}])
