@@ -428,7 +428,10 @@ def pooled_held_out(runs: list[dict]) -> list[dict]:
         seeds = [s for r in members for s in r["seeds"]]
         if len(members) < 2 or len(set(seeds)) != len(seeds):
             continue  # one set, or overlapping sets (a rerun, not a second sample)
-        per_seed = [d for r in members for d in r["metrics"]["per_seed"]]
+        # In seed order: the bootstrap's draws index the values, so the interval would otherwise depend on
+        # the order the folders were named in.
+        by_seed = sorted((s, d) for r in members for s, d in zip(r["seeds"], r["metrics"]["per_seed"]))
+        seeds, per_seed = [s for s, _ in by_seed], [d for _, d in by_seed]
         pooled.append({"label": members[0]["label"], "protocol": run_protocol(members[0]),
                        "folders": [r["folder"] for r in members], "seeds": seeds,
                        "accuracy": interval_estimates([d["accuracy"] for d in per_seed]),

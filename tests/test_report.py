@@ -249,6 +249,9 @@ def test_held_out_sets_of_one_configuration_are_pooled_and_nothing_else_is():
     assert p["accuracy"]["n"] == 6 and p["protocol"] == "custom"
     table = "\n".join(pooled_table([first, second]))
     assert "100,200,300,400,500,600" in table and f"{p['accuracy']['iqm']:.3f}" in table
+    # the folders' order changes nothing: the row reads its seeds in seed order
+    [q] = pooled_held_out([second, first])
+    assert q["seeds"] == p["seeds"] and q["accuracy"] == p["accuracy"] and q["folders"] == ["b", "a"]
     # nothing to pool
     assert pooled_held_out([first]) == []
     assert pooled_held_out([first, run("c", (100, 200, 300), (1, 1, 1))]) == []  # the same seeds again
