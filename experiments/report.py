@@ -2,12 +2,14 @@
 
     python -m experiments.report runs/A runs/B ... [--out docs/RESULTS.md] [--plot docs/curves.png]
                                                   [--title TEXT] [--notes FILE.md]
+                                                  [--paired runs/A,runs/C runs/B,runs/D ...]
 
 Tables: the runs (method, tasks, seeds, preset, env steps, wall time); after-training success per task and
 method (R[i][i], mean over seeds); A / FT / BWT+ / REM as mean +- SEM over seeds, next to the paper's
 numbers (docs/REFERENCE.md, section 5, mean over 3 seeds); the new-agent-per-task methods under both readings of R; the
 paper's findings checked; where our six-task runs and the paper's table part; the R matrices.
 ``--notes`` appends a hand-written markdown file (the why behind the numbers) after the generated tables.
+``--paired LEFT RIGHT`` adds two configurations' per-seed differences on the seeds they share.
 """
 
 from __future__ import annotations
