@@ -97,3 +97,26 @@ def test_doors_opened_counts_seeds_per_task_and_per_door_kind(tmp_path, capsys):
     assert "task 4 1/2" in out and "lever push: 2 of 4 (50%)" in out
     with pytest.raises(SystemExit):
         doors_opened.main([str(tmp_path / "run"), "--level", "0"])
+
+
+def test_each_attempt_is_labelled_with_the_start_its_protocol_gave_it():
+    """The cpu preset's adaptive protocol (reset-then-earlier): a task's own start, then restart 1 at the
+    previous network with its output reset, restart K >= 2 at the network K positions back; the label comes
+    from the restart's chunk (its attempt number), not from its index among the seed's attempts."""
+    from smoke_studies import _config
+
+    config = _config("--method", "ppo-stored", "--preset", "cpu", "--protocol", "adaptive")
+    tasks = [0, 1, 2, 3]
+    assert discovery.start_label(config, tasks, 2, 0) == "task start: previous"
+    assert discovery.start_label(config, tasks, 2, 6) == "restart: previous-output-reset"
+    assert discovery.start_label(config, tasks, 2, 12) == "restart: previous from task 0's network"
+    assert discovery.start_label(config, tasks, 3, 12) == "restart: previous from task 1's network"
+    fresh = _config("--method", "ppo", "--preset", "cpu", "--protocol", "adaptive")
+    assert discovery.start_label(fresh, tasks, 2, 6) == "restart: fresh"
+    items = [{"start": "restart: fresh", "found": None}, {"start": "task start: previous", "found": 1},
+             {"start": "task start: previous", "found": 4}, {"start": "restart: fresh", "found": 2}]
+    assert discovery.by_start(items) == [
+        {"start": "task start: previous", "attempts": 2, "transfers": 1, "found_later": 1, "never": 0,
+         "found_fraction": 1.0},
+        {"start": "restart: fresh", "attempts": 2, "transfers": 0, "found_later": 1, "never": 1,
+         "found_fraction": 0.5}]

@@ -23,7 +23,9 @@ The second table splits the attempts by their index in the task (0: the task's o
 and second restart; 3+: later ones), because the protocol begins each index at another start (adaptive:
 restart 1 at the previous network with its output reset, later ones at earlier networks). Restarts run only
 where the attempts before them failed, so a lower rate at a restart mixes its start with the harder
-seed-task pairs that reach it.
+seed-task pairs that reach it. The third splits them by the start itself (the run's recorded protocol
+says which start and network each restart began with), since the same index means another start under
+another protocol.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ from experiments.run_cl import parse_tasks
 
 
 def attempts(results: dict, tasks: tuple[int, ...], level: float = 0.5) -> list[dict]:
-    """Every attempt of every seed on the listed tasks: ``{"seed", "task", "attempt", "chunks", "found"}``,
+    """Every attempt of every seed on the listed tasks: ``{"seed", "task", "position", "attempt", "began_at",
+    "chunks", "found"}``, ``attempt`` its index in the task, ``began_at`` the task's chunk it began after, and
     ``found`` the 1-based chunk of the attempt where success first reached ``level`` (None: never)."""
     out = []
     restarts = results.get("restarts") or [[[] for _ in results["seeds"]] for _ in results["curves"]]
@@ -51,8 +54,9 @@ def attempts(results: dict, tasks: tuple[int, ...], level: float = 0.5) -> list[
             cuts = [0] + list(restarts[pos][s]) + [len(success)]
             for a, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
                 hits = [i + 1 for i, v in enumerate(success[lo:hi]) if v >= level]
-                out.append({"seed": seed, "task": curve["task"], "attempt": a, "chunks": hi - lo,
-                            "found": hits[0] if hits else None, "train_success": list(train[lo:hi])})
+                out.append({"seed": seed, "task": curve["task"], "position": pos, "attempt": a, "began_at": lo,
+                            "chunks": hi - lo, "found": hits[0] if hits else None,
+                            "train_success": list(train[lo:hi])})
     return out
 
 
@@ -72,19 +76,40 @@ def hazard(items: list[dict], window: int) -> list[dict]:
     return rows
 
 
+def _counts(group: list[dict]) -> dict:
+    transfers = sum(a["found"] == 1 for a in group)
+    later = sum(a["found"] not in (None, 1) for a in group)
+    return {"attempts": len(group), "transfers": transfers, "found_later": later,
+            "never": len(group) - transfers - later, "found_fraction": (transfers + later) / len(group)}
+
+
 def by_attempt(items: list[dict]) -> list[dict]:
     """Per attempt index (0, 1, 2, then "3+" together): attempts, transfers, found later, never, and the
     fraction found (transfers included)."""
     rows = []
     for index in (0, 1, 2, "3+"):
         group = [a for a in items if (a["attempt"] >= 3 if index == "3+" else a["attempt"] == index)]
-        if not group:
-            continue
-        transfers = sum(a["found"] == 1 for a in group)
-        later = sum(a["found"] not in (None, 1) for a in group)
-        rows.append({"attempt": index, "attempts": len(group), "transfers": transfers, "found_later": later,
-                     "never": len(group) - transfers - later, "found_fraction": (transfers + later) / len(group)})
+        if group:
+            rows.append({"attempt": index, **_counts(group)})
     return rows
+
+
+def start_label(config, tasks, position: int, began_at: int) -> str:
+    """What an attempt began with under ``config`` (a TrainConfig): the task's own start (``began_at`` 0) or
+    the stall restart's (the protocol's ``restart_plan`` for the restart after chunk ``began_at``), and the
+    network it read where that is not the previous task's."""
+    protocol = config.protocol.for_method(config.method)
+    if began_at == 0:
+        return f"task start: {config.task_start}"
+    start, slot = protocol.restart_plan(config.task_start, position, protocol.restart_attempt(began_at))
+    return f"restart: {start}" + ("" if slot is None else f" from task {tasks[slot]}'s network")
+
+
+def by_start(items: list[dict]) -> list[dict]:
+    """Per start label (:func:`start_label`, in the items' ``"start"``), first attempts first: the counts of
+    :func:`by_attempt`."""
+    labels = sorted({a["start"] for a in items}, key=lambda x: (not x.startswith("task start"), x))
+    return [{"start": label, **_counts([a for a in items if a["start"] == label])} for label in labels]
 
 
 def early_check(items: list[dict], at: int, below: float) -> dict:
@@ -122,11 +147,18 @@ def main(argv=None) -> dict:
         p.error(f"--check-at must be a chunk >= 1, got {args.check_at}")
     if not 0.0 <= args.check_below <= 1.0:
         p.error(f"--check-below must be in [0, 1], got {args.check_below}")
+    from hnppo_jax.study import config_from_study
+
     items = []
     for folder in args.runs:
         r = load_run(folder)
+        try:
+            config = config_from_study({"config": r["config"]})
+        except (KeyError, TypeError, ValueError):  # a record this version cannot rebuild
+            config = None
         for a in attempts(r, args.tasks, args.level):
-            items.append({"run": folder.name, "method": r["label"], **a})
+            start = "?" if config is None else start_label(config, r["tasks"], a["position"], a["began_at"])
+            items.append({"run": folder.name, "method": r["label"], **a, "start": start})
     rows = hazard(items, args.window)
     transfers = sum(a["found"] == 1 for a in items)
     found = sum(a["found"] not in (None, 1) for a in items)
@@ -140,8 +172,14 @@ def main(argv=None) -> dict:
     for row in split:
         print(f"| {row['attempt']} | {row['attempts']} | {row['transfers']} | {row['found_later']} | {row['never']} | "
               f"{row['found_fraction']:.2f} |")
+    starts = by_start(items)
+    print("| start | attempts | transfers | found later | never | found |\n|---|---|---|---|---|---|")
+    for row in starts:
+        print(f"| {row['start']} | {row['attempts']} | {row['transfers']} | {row['found_later']} | {row['never']} | "
+              f"{row['found_fraction']:.2f} |")
     summary = {"tasks": list(args.tasks), "level": args.level, "window": args.window, "attempts": items,
-               "transfers": transfers, "found_later": found, "hazard": rows, "by_attempt": split}
+               "transfers": transfers, "found_later": found, "hazard": rows, "by_attempt": split,
+               "by_start": starts}
     if args.check_at is not None:
         try:
             check = early_check(items, args.check_at, args.check_below)
