@@ -412,6 +412,12 @@ def configuration_key(r: dict) -> tuple:
     return r["method"], r.get("preset"), json.dumps(config, sort_keys=True)
 
 
+def _seed_readings(runs: list[dict]) -> list[tuple[int, dict]]:
+    """``(seed, that seed's metrics)`` over the runs, in seed order: the bootstrap's draws index the values,
+    so an interval would otherwise depend on the order the folders were named in."""
+    return sorted((s, d) for r in runs for s, d in zip(r["seeds"], r["metrics"]["per_seed"]))
+
+
 def pooled_held_out(runs: list[dict]) -> list[dict]:
     """Runs of one configuration on several held-out seed sets, pooled: where two or more six-task runs
     share method, preset, config and protocol, use no tuning seed and have disjoint seeds, their per-seed
@@ -430,9 +436,7 @@ def pooled_held_out(runs: list[dict]) -> list[dict]:
         seeds = [s for r in members for s in r["seeds"]]
         if len(members) < 2 or len(set(seeds)) != len(seeds):
             continue  # one set, or overlapping sets (a rerun, not a second sample)
-        # In seed order: the bootstrap's draws index the values, so the interval would otherwise depend on
-        # the order the folders were named in.
-        by_seed = sorted((s, d) for r in members for s, d in zip(r["seeds"], r["metrics"]["per_seed"]))
+        by_seed = _seed_readings(members)
         seeds, per_seed = [s for s, _ in by_seed], [d for _, d in by_seed]
         pooled.append({"label": members[0]["label"], "protocol": run_protocol(members[0]),
                        "folders": [r["folder"] for r in members], "seeds": seeds,
@@ -476,40 +480,44 @@ def paired_side(runs: list[dict]) -> dict:
     seeds = [s for r in runs for s in r["seeds"]]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"a paired side's runs repeat a seed ({seeds}); a rerun is not a second sample")
-    per_seed = [(s, d) for r in runs for s, d in zip(r["seeds"], r["metrics"]["per_seed"])]
+    per_seed = _seed_readings(runs)
     return {"label": runs[0]["label"], "folders": [r["folder"] for r in runs],
             "accuracy": {s: d["accuracy"] for s, d in per_seed},
             "remembering": {s: d["remembering"] for s, d in per_seed}}
 
 
-def paired_table(pairs: list[tuple[list[dict], list[dict]]]) -> list[str]:
-    """Per-seed differences (left - right) of A and REM between two configurations on the same seeds, each
-    an IQM with its 95% bootstrap interval (:func:`hnppo_jax.metrics.paired_difference`). A row says one
-    side is ahead only where the interval of A's difference excludes 0."""
+def paired_row(left_runs: list[dict], right_runs: list[dict]) -> str:
+    """One row of :func:`paired_table`: the per-seed differences (left - right) of A and REM between two
+    configurations on the same seeds, each an IQM with its 95% bootstrap interval
+    (:func:`hnppo_jax.metrics.paired_difference`), and each side's own A on those seeds. The row says one
+    side is ahead only where the interval of A's difference excludes 0. ValueError on sides that cannot be
+    paired (:func:`paired_side`, :func:`hnppo_jax.metrics.paired_difference`)."""
     from hnppo_jax.metrics import interval_estimates, paired_difference
 
-    if not pairs:
+    left, right = paired_side(left_runs), paired_side(right_runs)
+    a = paired_difference(left["accuracy"], right["accuracy"])
+    rem = paired_difference(left["remembering"], right["remembering"])
+    reading = (f"{left['label'] if a['low'] > 0 else right['label']} ahead" if a["separated"]
+               else f"not separated at {a['n']} seeds")
+    side = lambda s: f"{s['label']} (" + ", ".join(f"`{f}`" for f in s["folders"]) + ")"  # noqa: E731
+    on_seeds = lambda s: _iqm_cell(interval_estimates([s["accuracy"][k] for k in a["seeds"]]))  # noqa: E731
+    return (f"| {side(left)} | {side(right)} | {','.join(map(str, a['seeds']))} | {on_seeds(left)} | "
+            f"{on_seeds(right)} | " + " / ".join(f"{d:+.3f}" for d in a["differences"])
+            + f" | {a['iqm']:+.3f} [{a['low']:+.3f}, {a['high']:+.3f}] | "
+            f"{rem['iqm']:+.3f} [{rem['low']:+.3f}, {rem['high']:+.3f}] | {reading} |")
+
+
+def paired_table(rows: list[str]) -> list[str]:
+    """The rows of :func:`paired_row` under their heading (nothing where no pair was asked for)."""
+    if not rows:
         return []
-    lines = ["", "## Paired differences on shared seeds", "",
-             "Each row: two configurations on the same seeds, the difference left - right per seed, and its "
-             "IQM with the 95% bootstrap interval. A side is ahead only where A's interval excludes 0; "
-             "otherwise the two are not separated at that many seeds.", "",
-             "| left | right | seeds | left A: IQM [95% CI] | right A: IQM [95% CI] | A: left - right per seed | "
-             "A difference: IQM [95% CI] | REM difference: IQM [95% CI] | reading |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for left_runs, right_runs in pairs:
-        left, right = paired_side(left_runs), paired_side(right_runs)
-        a = paired_difference(left["accuracy"], right["accuracy"])
-        rem = paired_difference(left["remembering"], right["remembering"])
-        reading = (f"{left['label'] if a['low'] > 0 else right['label']} ahead" if a["separated"]
-                   else f"not separated at {a['n']} seeds")
-        side = lambda s: f"{s['label']} (" + ", ".join(f"`{f}`" for f in s["folders"]) + ")"  # noqa: E731
-        on_seeds = lambda s: _iqm_cell(interval_estimates([s["accuracy"][k] for k in a["seeds"]]))  # noqa: E731
-        lines.append(f"| {side(left)} | {side(right)} | {','.join(map(str, a['seeds']))} | {on_seeds(left)} | "
-                     f"{on_seeds(right)} | " + " / ".join(f"{d:+.3f}" for d in a["differences"])
-                     + f" | {a['iqm']:+.3f} [{a['low']:+.3f}, {a['high']:+.3f}] | "
-                     f"{rem['iqm']:+.3f} [{rem['low']:+.3f}, {rem['high']:+.3f}] | {reading} |")
-    return lines
+    return ["", "## Paired differences on shared seeds", "",
+            "Each row: two configurations on the same seeds, the difference left - right per seed, and its "
+            "IQM with the 95% bootstrap interval. A side is ahead only where A's interval excludes 0; "
+            "otherwise the two are not separated at that many seeds.", "",
+            "| left | right | seeds | left A: IQM [95% CI] | right A: IQM [95% CI] | A: left - right per seed | "
+            "A difference: IQM [95% CI] | REM difference: IQM [95% CI] | reading |",
+            "|---|---|---|---|---|---|---|---|---|", *rows]
 
 
 def hypernetwork_over_storage(runs: list[dict], level: float = 0.9) -> list[str]:
@@ -561,10 +569,9 @@ def _fmt(x, digits=2):
 
 
 def render(runs: list[dict], title: str = "Results", notes: str | None = None, command: str | None = None,
-           images: list[tuple[str, str]] | None = None,
-           pairs: list[tuple[list[dict], list[dict]]] | None = None) -> str:
-    """The page. ``images``: ``(caption, relative path)`` pairs embedded after the run list; ``pairs``:
-    (left runs, right runs) for the paired table."""
+           images: list[tuple[str, str]] | None = None, paired_rows: list[str] | None = None) -> str:
+    """The page. ``images``: ``(caption, relative path)`` pairs embedded after the run list;
+    ``paired_rows``: the rows of :func:`paired_row` for the paired table."""
     from experiments.seeds import seed_group
 
     command = command or "python -m experiments.report " + " ".join(r["folder"] for r in runs)
@@ -577,7 +584,7 @@ def render(runs: list[dict], title: str = "Results", notes: str | None = None, c
                      f"{optimizer_summary(r)} | {r['env_steps']:,} | {r['wall_time_s'] / 60:.1f} min |")
     lines += protocol_tables(runs)
     lines += pooled_table(runs)
-    lines += paired_table(pairs or [])
+    lines += paired_table(paired_rows or [])
     lines += hypernetwork_over_storage(runs)
     for caption, path in images or []:
         lines += ["", f"![{caption}]({path})"]
@@ -706,15 +713,14 @@ def main(argv=None):
         notes = args.notes.read_text()
     runs = [load_run(folder) for folder in args.runs]
     loaded = {r["folder"]: r for r in runs}
-    pairs = []
-    for left, right in args.paired:  # every pair checked before anything is written
+    paired_rows = []
+    for left, right in args.paired:  # every pair read before anything is written
         sides = [[loaded.get(str(Path(f))) or load_run(Path(f)) for f in side.split(",") if f]
                  for side in (left, right)]
         try:
-            paired_table([tuple(sides)])
+            paired_rows.append(paired_row(*sides))
         except ValueError as exc:
             p.error(f"--paired {left} {right}: {exc}")
-        pairs.append(tuple(sides))
     command = "python -m experiments.report " + " ".join(str(f) for f in args.runs)
     for flag, value in (("--out", args.out), ("--plot", args.plot), ("--notes", args.notes)):
         if value is not None:
@@ -731,7 +737,7 @@ def main(argv=None):
         rel = lambda p: os.path.relpath(p.resolve(), here)  # noqa: E731
         images = [("Learning curves: eval success per task, mean +- SEM over seeds", rel(args.plot)),
                   ("R matrices (mean over seeds)", rel(r_matrix_path(args.plot)))]
-    text = render(runs, title=args.title, notes=notes, command=command, images=images, pairs=pairs)
+    text = render(runs, title=args.title, notes=notes, command=command, images=images, paired_rows=paired_rows)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)

@@ -167,16 +167,12 @@ def main(argv=None) -> dict:
     print("| chunks | at risk | found | hazard |\n|---|---|---|---|")
     for row in rows:
         print(f"| {row['chunks']} | {row['at_risk']} | {row['found']} | {row['hazard']:.2f} |")
-    split = by_attempt(items)
-    print("| attempt | attempts | transfers | found later | never | found |\n|---|---|---|---|---|---|")
-    for row in split:
-        print(f"| {row['attempt']} | {row['attempts']} | {row['transfers']} | {row['found_later']} | {row['never']} | "
-              f"{row['found_fraction']:.2f} |")
-    starts = by_start(items)
-    print("| start | attempts | transfers | found later | never | found |\n|---|---|---|---|---|---|")
-    for row in starts:
-        print(f"| {row['start']} | {row['attempts']} | {row['transfers']} | {row['found_later']} | {row['never']} | "
-              f"{row['found_fraction']:.2f} |")
+    split, starts = by_attempt(items), by_start(items)
+    for key, table in (("attempt", split), ("start", starts)):
+        print(f"| {key} | attempts | transfers | found later | never | found |\n|---|---|---|---|---|---|")
+        for row in table:
+            print(f"| {row[key]} | {row['attempts']} | {row['transfers']} | {row['found_later']} | {row['never']} | "
+                  f"{row['found_fraction']:.2f} |")
     summary = {"tasks": list(args.tasks), "level": args.level, "window": args.window, "attempts": items,
                "transfers": transfers, "found_later": found, "hazard": rows, "by_attempt": split,
                "by_start": starts}
