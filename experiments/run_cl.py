@@ -117,7 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "preset's fixed budgets, no schedule) or adaptive (budget scale, early end at 0.9 with "
                         "the budget carried, stall restarts, critic reset); the same for every method; "
                         "adaptive-embedding (adaptive for a hypernetwork that starts a task by its embedding: "
-                        "--task-start previous-embedding, e.g. the compact preset). Default: "
+                        "--task-start previous-embedding, e.g. the compact preset); adaptive-by-door and "
+                        "adaptive-embedding-by-door (the same with the restart start chosen by the kind of door: a "
+                        "pull door keeps an earlier network whole, a push door resets it; docs/DECISIONS.md, H18). "
+                        "Default: "
                         "the preset's (cpu: adaptive; paper, smoke: paper), or with --resume the one the study ran")
     p.add_argument("--out", required=True, type=Path, help="the study's folder (study.json, checkpoints, results)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
@@ -145,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(previous); restart K at position p from position (p - 1 - K) mod p's (earlier); or "
                         "restart 1 with --restart-start at the previous network and restart K >= 2 with the "
                         "method's own start at position (p - K) mod p's (reset-then-earlier)")
+    g.add_argument("--pull-restart-start", choices=TASK_STARTS, default=None,
+                   help="protocol override: at a door that opens toward the robot, every stall restart begins "
+                        "with this start at an earlier network (restart 1 the previous task's, restart K >= 2 "
+                        "position (p - K) mod p's), and --restart-start/--restart-source rule the push doors")
     g.add_argument("--end-task-at", type=_rate_or_off, default=None,
                    help="protocol override: end a task after the first chunk in which every seed's training "
                         "success is at least P ('off': every task runs its whole budget)")
@@ -411,7 +418,8 @@ def build_config(args, parser):
 
 PROTOCOL_FLAGS = {"restart_every": "--restart-every", "restart_below": "--restart-below",
                   "restart_check": "--restart-check", "restart_start": "--restart-start",
-                  "restart_source": "--restart-source", "end_task_at": "--end-task-at",
+                  "restart_source": "--restart-source", "pull_restart_start": "--pull-restart-start",
+                  "end_task_at": "--end-task-at",
                   "carry_budget": "--carry-budget", "critic_reset": "--critic-reset"}
 
 
@@ -445,7 +453,8 @@ def resolve_protocol(args, method: str):
         changes.setdefault("carry_budget", False)
     if changes.get("restart_every") == 0:  # a restart turned off takes its settings with it
         changes.update({k: v for k, v in (("restart_check", "last"), ("restart_start", None),
-                                         ("restart_source", "previous")) if k not in changes})
+                                         ("restart_source", "previous"), ("pull_restart_start", None))
+                        if k not in changes})
     if not changes:
         return protocol
     protocol = dataclasses.replace(protocol, name="custom", **changes)

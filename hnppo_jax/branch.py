@@ -63,7 +63,7 @@ def replay_schedule(config, tasks, progress: dict, upto: int) -> tuple[list[dict
     return out_chunks, out_restarts
 
 
-def _fired_restarts_start(config, progress: dict, upto: int) -> list:
+def _fired_restarts_start(config, tasks, progress: dict, upto: int) -> list:
     """For every restart recorded through position ``upto``: what ``config`` would begin it with (the
     attempt's number, which picks its keys, the start and the source slot). Two configs that agree on this
     list make the same restarted attempts."""
@@ -74,7 +74,7 @@ def _fired_restarts_start(config, progress: dict, upto: int) -> list:
             for c in chunks:
                 attempt = protocol.restart_attempt(c) if protocol.restart_every else None
                 # attempt 0: the restart start, no source
-                start, slot = protocol.restart_plan(config.task_start, pos, attempt or 0)
+                start, slot = protocol.restart_plan(config.task_start, pos, attempt or 0, tasks[pos])
                 out.append((pos, c, attempt, start, max(pos - 1, 0) if slot is None else slot))
     return out
 
@@ -126,7 +126,8 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
     progress.setdefault("restarts", [[[] for _ in range(n_seeds)] for _ in range(progress["done_tasks"])])
     progress.setdefault("task_chunks", [_task_chunks(old, src["tasks"][q], progress["curves"][q])
                                         for q in range(progress["done_tasks"])])
-    if _fired_restarts_start(old, progress, after) != _fired_restarts_start(config, progress, after):
+    if (_fired_restarts_start(old, record["tasks"], progress, after)
+            != _fired_restarts_start(config, record["tasks"], progress, after)):
         raise BranchError(f"--branch-from {source}: a stall restart fired by position {after} that this study "
                           "would begin otherwise (another attempt number, start or source network)")
     task_chunks, restarts = replay_schedule(config, record["tasks"], progress, after)

@@ -52,6 +52,10 @@ class TaskProtocol:
         p from position (p - 1 - K) mod p's (``earlier``); or restart 1 with ``restart_start`` at the
         previous network and restart K >= 2 with the method's own start at position (p - K) mod p's
         (``reset-then-earlier``).
+      pull_restart_start: at a door that opens toward the robot (a pull door, ``door_mjx.tasks``), every stall
+        restart begins with this start at an earlier network: restart 1 at the previous task's, restart
+        K >= 2 at position (p - K) mod p's; ``restart_start`` and ``restart_source`` then rule the push
+        doors alone (None: every door restarts alike). Why: docs/DECISIONS.md, "H18".
       critic_reset: a new task's critic starts at a fresh PPO init (methods that carry their critic).
 
     Methods that start a new agent at every task (ppo, hnppo-fresh) take the budgets, the early end and
@@ -69,6 +73,7 @@ class TaskProtocol:
     restart_check: str = "last"
     restart_start: str | None = None
     restart_source: str = "previous"
+    pull_restart_start: str | None = None
     critic_reset: bool = False
 
     def __post_init__(self):
@@ -97,7 +102,8 @@ class TaskProtocol:
         if self.restart_source not in RESTART_SOURCES:
             raise ValueError(f"restart_source must be one of {RESTART_SOURCES}, got {self.restart_source!r}")
         if not self.restart_every:
-            for field, off in (("restart_check", "last"), ("restart_start", None), ("restart_source", "previous")):
+            for field, off in (("restart_check", "last"), ("restart_start", None), ("restart_source", "previous"),
+                               ("pull_restart_start", None)):
                 if getattr(self, field) != off:
                     raise ValueError(f"{field} is part of the stall restart: set restart_every too")
         if not isinstance(self.critic_reset, bool):
@@ -110,7 +116,7 @@ class TaskProtocol:
         restart from and no critic to reset, so those fields go to their off values (the name stays)."""
         p = dataclasses.replace(self, critic_reset=False) if method in FRESH_CRITIC else self
         if method in FRESH_PER_TASK:
-            p = dataclasses.replace(p, restart_start=None, restart_source="previous")
+            p = dataclasses.replace(p, restart_start=None, restart_source="previous", pull_restart_start=None)
         return p
 
     def check_method(self, method: str, task_start: str) -> None:
@@ -120,7 +126,7 @@ class TaskProtocol:
             raise ValueError(f"protocol {self.name!r}: {method}'s critic is new at every task already, so it "
                              "cannot take critic_reset=True")
         if method in FRESH_PER_TASK:
-            for field, off in (("restart_start", None), ("restart_source", "previous")):
+            for field, off in (("restart_start", None), ("restart_source", "previous"), ("pull_restart_start", None)):
                 if getattr(self, field) != off:
                     raise ValueError(f"protocol {self.name!r}: {method} starts a new agent at every task (a "
                                      f"restart is a new agent too), so it cannot take {field}={getattr(self, field)!r}")
@@ -132,19 +138,24 @@ class TaskProtocol:
                              f"that begins at the previous network, and {method}'s task start {task_start!r} only "
                              "picks an embedding (choose another task start, e.g. previous, or another protocol)")
         carried = method in FINETUNE_METHODS
-        if self.restart_start is not None:
-            from hnppo_jax.hnppo import GATED_STARTS, TASK_STARTS
+        from hnppo_jax.hnppo import GATED_STARTS, TASK_STARTS
 
+        for field in ("restart_start", "pull_restart_start"):
+            start = getattr(self, field)
+            if start is None:
+                continue
             allowed = CARRIED_STARTS if carried else TASK_STARTS
-            if self.restart_start not in allowed:
-                raise ValueError(f"protocol {self.name!r}: {method} cannot take restart_start="
-                                 f"{self.restart_start!r}; choose one of {allowed}")
+            if field == "pull_restart_start":  # it begins at an earlier network: a drawn one reads none
+                allowed = tuple(a for a in allowed if a != "drawn")
+            if start not in allowed:
+                raise ValueError(f"protocol {self.name!r}: {method} cannot take {field}={start!r}; choose one "
+                                 f"of {allowed}")
             # A gated start records its measured transfer in the agent's state, which only a study whose own
             # task start is gated carries.
-            if self.restart_start in GATED_STARTS and task_start not in GATED_STARTS:
-                raise ValueError(f"protocol {self.name!r}: restart_start={self.restart_start!r} measures the "
-                                 f"previous network's transfer, which only a gated task start records; "
-                                 f"{method}'s task start is {task_start!r}")
+            if start in GATED_STARTS and task_start not in GATED_STARTS:
+                raise ValueError(f"protocol {self.name!r}: {field}={start!r} measures the previous network's "
+                                 f"transfer, which only a gated task start records; {method}'s task start is "
+                                 f"{task_start!r}")
         # 'earlier' begins every restart with the restart start at an earlier network; 'reset-then-earlier'
         # only its later ones, with the task start (checked below), so its first may be a drawn network.
         if self.restart_source == "earlier" and self.restart_task_start(task_start) == "drawn":
@@ -207,10 +218,19 @@ class TaskProtocol:
             return 0
         return sum(chunks_of(tasks[q]) - tc["run"] for q, tc in enumerate(task_chunks))
 
-    def restart_plan(self, task_start: str, position: int, attempt: int) -> tuple[str, int | None]:
-        """``(start, source_slot)`` of stall restart ``attempt`` (>= 1) of the task at ``position``: the
-        task start it begins with and the earlier slot whose network that start reads (None: the
-        previous slot, as the first attempt). ``task_start``: the method's own start."""
+    def restart_plan(self, task_start: str, position: int, attempt: int,
+                     task: int | None = None) -> tuple[str, int | None]:
+        """``(start, source_slot)`` of stall restart ``attempt`` (>= 1) of task id ``task`` at ``position``:
+        the task start it begins with and the earlier slot whose network that start reads (None: the
+        previous slot, as the first attempt). ``task_start``: the method's own start. ``task`` is needed
+        only by a protocol whose restarts depend on the door (``pull_restart_start``)."""
+        if self.pull_restart_start is not None and position >= 1 and attempt >= 1:
+            if task is None:
+                raise ValueError(f"protocol {self.name!r} restarts by the kind of door: restart_plan needs the task id")
+            from door_mjx.tasks import TASKS, check_task_id
+
+            if TASKS[check_task_id(task)].opening > 0:
+                return self.pull_restart_start, (None if attempt == 1 else (position - attempt) % position)
         restart_start = self.restart_task_start(task_start)
         if self.restart_source == "previous" or position < 1 or attempt < 1:
             return restart_start, None
@@ -234,7 +254,15 @@ ADAPTIVE = TaskProtocol(name="adaptive", budget_scale=(1.0, 1.0, 5 / 3, 4 / 3, 7
 # reset), later ones at an earlier task's embedding, and the critic is the one the embedding generates.
 ADAPTIVE_EMBEDDING = dataclasses.replace(ADAPTIVE, name="adaptive-embedding", restart_start="drawn",
                                          critic_reset=False)
-PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE, ADAPTIVE_EMBEDDING)}
+# The -by-door entries (H18, docs/DECISIONS.md): the restart start chosen by the kind of door. At a pull door
+# a restart keeps an earlier network whole (the previous task's first, then older ones), since resetting the
+# output throws away the pull that a lever pull needs; at a push door every restart begins at the previous
+# network with what would pull removed (its output reset; for an embedding, a drawn one).
+ADAPTIVE_BY_DOOR = dataclasses.replace(ADAPTIVE, name="adaptive-by-door", restart_source="previous",
+                                       pull_restart_start="previous")
+ADAPTIVE_EMBEDDING_BY_DOOR = dataclasses.replace(ADAPTIVE_EMBEDDING, name="adaptive-embedding-by-door",
+                                                 restart_source="previous", pull_restart_start="previous-embedding")
+PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE, ADAPTIVE_EMBEDDING, ADAPTIVE_BY_DOOR, ADAPTIVE_EMBEDDING_BY_DOOR)}
 
 
 def named(name: str) -> TaskProtocol:

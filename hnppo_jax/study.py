@@ -714,7 +714,7 @@ class _Study:
 
         protocol, seeds, task = self.protocol, self.seeds, self.tasks[pos]
         attempt = protocol.restart_attempt(c + 1)
-        start, source = protocol.restart_plan(self.config.task_start, pos, attempt)
+        start, source = protocol.restart_plan(self.config.task_start, pos, attempt, task)
         again, _ = begin_task(*self.programs_starting(start), self.reset_envs, self.seeds_arr, agents, pos, task,
                               attempt=attempt, source=source)
         chosen = place(jnp.asarray(stalled), self.layout)

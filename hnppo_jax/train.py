@@ -139,8 +139,9 @@ class TrainConfig:
                 raise ValueError("hnppo's critic reset is the protocol's: use a protocol with critic_reset=True, "
                                  "not HNPPOConfig.critic_start='reset'")
         self.protocol.check_method(self.method, self.task_start)
-        if self.protocol.restart_start is not None and self.is_hn:
-            dataclasses.replace(self.hnppo, task_start=self.protocol.restart_start)  # HNPPOConfig's own checks
+        for start in (self.protocol.restart_start, self.protocol.pull_restart_start):
+            if start is not None and self.is_hn:
+                dataclasses.replace(self.hnppo, task_start=start)  # HNPPOConfig's own checks
 
     @property
     def task_start(self) -> str:

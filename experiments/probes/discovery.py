@@ -101,7 +101,8 @@ def start_label(config, tasks, position: int, began_at: int) -> str:
     protocol = config.protocol.for_method(config.method)
     if began_at == 0:
         return f"task start: {config.task_start}"
-    start, slot = protocol.restart_plan(config.task_start, position, protocol.restart_attempt(began_at))
+    start, slot = protocol.restart_plan(config.task_start, position, protocol.restart_attempt(began_at),
+                                         tasks[position])
     return f"restart: {start}" + ("" if slot is None else f" from task {tasks[slot]}'s network")
 
 
