@@ -25,14 +25,22 @@ def test_named_protocols_are_frozen():
     assert dataclasses.asdict(PAPER) == {
         "name": "paper", "budget_scale": None, "end_task_at": None, "carry_budget": False, "restart_every": 0,
         "restart_below": 0.01, "restart_check": "last", "restart_start": None, "restart_source": "previous",
-        "critic_reset": False}
+        "pull_restart_start": None, "critic_reset": False}
     assert dataclasses.asdict(ADAPTIVE) == {
         "name": "adaptive", "budget_scale": (1.0, 1.0, 5 / 3, 4 / 3, 7 / 6, 7 / 6), "end_task_at": 0.9,
         "carry_budget": True, "restart_every": 6, "restart_below": 0.01, "restart_check": "window-best",
-        "restart_start": "previous-output-reset", "restart_source": "reset-then-earlier", "critic_reset": True}
+        "restart_start": "previous-output-reset", "restart_source": "reset-then-earlier", "pull_restart_start": None,
+        "critic_reset": True}
     assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING) == {
         **dataclasses.asdict(ADAPTIVE), "name": "adaptive-embedding", "restart_start": "drawn", "critic_reset": False}
-    assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive", "adaptive-embedding"}
+    assert dataclasses.asdict(protocol_lib.ADAPTIVE_BY_DOOR) == {
+        **dataclasses.asdict(ADAPTIVE), "name": "adaptive-by-door", "restart_source": "previous",
+        "pull_restart_start": "previous"}
+    assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING_BY_DOOR) == {
+        **dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING), "name": "adaptive-embedding-by-door",
+        "restart_source": "previous", "pull_restart_start": "previous-embedding"}
+    assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive", "adaptive-embedding", "adaptive-by-door",
+                                           "adaptive-embedding-by-door"}
     # the cpu preset's budgets, and the smoke preset's, rounded to whole chunks
     assert ADAPTIVE.budgets((144,) * 6, 12) == (144, 144, 240, 192, 168, 168)
     assert ADAPTIVE.budgets((2,) * 6, 1) == (2, 2, 3, 3, 2, 2)
@@ -51,6 +59,7 @@ BAD_PROTOCOLS = [
     (dict(budget_scale=(1.0,) * 5 + (0.0,)), "budget_scale needs 6 positive factors"),
     (dict(restart_every=-1), "restart_every must be an int >= 0"),
     (dict(critic_reset=1), "critic_reset must be a bool"),
+    (dict(pull_restart_start="previous"), "pull_restart_start is part of the stall restart: set restart_every too"),
 ]
 
 
@@ -91,6 +100,48 @@ def test_a_protocol_reaches_every_method():
     # the chunk program never reads the protocol: studies under either share it
     assert (_config("--method", "ppo-finetune").program_key()
             == _config("--method", "ppo-finetune", "--protocol", "paper").program_key())
+
+
+def test_restarts_by_the_kind_of_door_keep_a_network_at_a_pull_door_and_reset_it_at_a_push_door():
+    """H18 (docs/DECISIONS.md): at a pull door (tasks 0-3) every restart keeps an earlier network whole, the
+    previous task's first and then older ones; at a push door (4, 5) the protocol's own restart start at the
+    previous network; position 0 has no earlier network, so it restarts as before. The door is the task
+    id's, not the position's."""
+    store = protocol_lib.named("adaptive-by-door").for_method("ppo-stored")
+    plans = {(p, k): store.restart_plan("previous", p, k, task=p) for p in range(6) for k in (1, 2, 3)}
+    assert plans[0, 1] == plans[0, 2] == ("previous-output-reset", None)
+    assert [plans[3, k] for k in (1, 2, 3)] == [("previous", None), ("previous", 1), ("previous", 0)]
+    assert [plans[2, k] for k in (1, 2, 3)] == [("previous", None), ("previous", 0), ("previous", 1)]
+    assert {plans[p, k] for p in (4, 5) for k in (1, 2, 3)} == {("previous-output-reset", None)}
+    # a push door early in the sequence (tasks 4, 2): its restarts reset; the pull door after it keeps
+    assert store.restart_plan("previous", 1, 1, task=4) == ("previous-output-reset", None)
+    assert store.restart_plan("previous", 1, 2, task=2) == ("previous", 0)
+    emb = protocol_lib.named("adaptive-embedding-by-door")
+    assert emb.restart_plan("embedding-gated", 2, 1, task=2) == ("previous-embedding", None)
+    assert emb.restart_plan("embedding-gated", 4, 2, task=4) == ("drawn", None)
+    # without the door the plan cannot be made (a protocol that ignores doors needs none)
+    with pytest.raises(ValueError, match="restarts by the kind of door: restart_plan needs the task id"):
+        emb.restart_plan("embedding-gated", 2, 1)
+    assert ADAPTIVE.restart_plan("previous", 2, 2) == ("previous", 0)
+    # the CLI: the named entries, the flag, and what each method refuses
+    assert _config("--method", "ppo-stored", "--protocol", "adaptive-by-door").protocol == store
+    flagged = _config("--method", "ppo-stored", "--restart-source", "previous", "--pull-restart-start", "previous")
+    assert flagged.protocol.name == "adaptive-by-door"
+    assert _config("--method", "ppo", "--protocol", "adaptive-by-door").protocol.pull_restart_start is None
+    assert _config("--method", "ppo-stored", "--protocol", "adaptive-by-door", "--restart-every", "0"
+                   ).protocol.pull_restart_start is None
+    for argv, message in ((["--method", "ppo-stored", "--pull-restart-start", "drawn"],
+                           "ppo-stored cannot take pull_restart_start='drawn'"),
+                          (["--method", "ppo", "--pull-restart-start", "previous"],
+                           "ppo starts a new agent at every task .* cannot take pull_restart_start='previous'"),
+                          (["--method", "hnppo", "--pull-restart-start", "embedding-gated"],
+                           "pull_restart_start='embedding-gated' measures the previous network's transfer")):
+        with pytest.raises(SystemExit):
+            _config(*argv)
+        with pytest.raises(ValueError, match=message):
+            p = dataclasses.replace(ADAPTIVE, name="custom", critic_reset=False, restart_start=None,
+                                    restart_source="previous", pull_restart_start=argv[-1])
+            p.check_method(argv[1], "fresh" if argv[1] == "ppo" else "previous")
 
 
 def test_committed_studies_name_the_protocol_they_ran():

@@ -98,7 +98,9 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
     """--restart-source reset-then-earlier: restart 1 is the --restart-start at the previous network (the same
     numbers as the plain restart with that start), restart K >= 2 the task start at position (p - K) mod p's
     network (at position 2, restart 2: task 0's, kept), so task 2's third chunk differs and nothing before it
-    does. Settings where the two starts are one, or the task start is drawn, are refused."""
+    does. Settings where the two starts are one, or the task start is drawn, are refused. With
+    --pull-restart-start the start is the door's (a pull door keeps the previous network, a push door takes
+    --restart-start), checked against the probe's repeat of each first restart."""
     restart = ["--tasks", "0-2", "--updates-per-task", "2,2,3,2,2,2", "--task-start", "previous",
                "--restart-every", "1", "--restart-below", "1", "--restart-start", "previous-output-reset"]
     plain, alternating = tmp_path / "plain", tmp_path / "alternating"
@@ -118,6 +120,20 @@ def test_restart_source_reset_then_earlier_alternates_the_starts(runs, tmp_path,
                                    "previous-output-reset", "--attempts", "1", "--chunks", "1"])
     assert probe["curve"][0]["reward"] == pytest.approx(
         [alternating["curves"][2]["reward"][s][1] for s in range(2)], rel=1e-6)
+    # By the kind of door (H18): tasks 0, 4, 2 put a push door between two pull doors. Each first restart
+    # is the one the probe repeats from the checkpoint with that door's start and attempt 1's keys: the
+    # output reset at the push door (position 1), the previous network kept whole at the pull door after it.
+    by_door = tmp_path / "by-door"
+    _run(by_door, "hnppo", *restart[2:], "--tasks", "0,4,2", "--pull-restart-start", "previous")
+    got = _load(by_door)
+    assert got["config"]["protocol"]["pull_restart_start"] == "previous"
+    assert got["restarts"] == [[[1], [1]], [[1], [1]], [[1, 2], [1, 2]]]
+    assert got["curves"][0] == plain["curves"][0]  # position 0 has no earlier network: restarts as before
+    for after, start in ((0, "previous-output-reset"), (1, "previous")):
+        probe = probe_task_start.main([str(by_door), "--after-task", str(after), "--task-start", start,
+                                       "--attempts", "1", "--chunks", "1"])
+        assert probe["curve"][0]["reward"] == pytest.approx(
+            [got["curves"][after + 1]["reward"][s][1] for s in range(2)], rel=1e-6), start
     cfg = _config("--method", "hnppo", "--restart-every", "2", "--task-start", "previous",
                   "--restart-start", "previous-output-reset", "--restart-source", "reset-then-earlier")
     plans = [cfg.protocol.restart_plan(cfg.task_start, p, k) for p, k in ((0, 1), (0, 2), (1, 1), (1, 2), (2, 1), (2, 2), (2, 3),
