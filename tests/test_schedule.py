@@ -369,6 +369,7 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo", "hnppo-heldout-0-5-3s", "cpu"), ("ppo-stored", "ppo-stored-heldout-0-5-3s", "cpu"),
                                             ("ppo-stored", "ppo-stored-fifth-0-5-3s", "cpu"),
                                             ("ppo-stored", "ppo-stored-fourth-0-5-3s", "cpu"),
+                                            ("ppo-stored", "ppo-stored-0-5-3s", "cpu"),
                                             ("hnppo-fc", "hnppo-fc-heldout-0-5-3s", "cpu"),
                                             ("ppo-finetune", "ppo-finetune-heldout-0-5-3s", "cpu"),
                                             ("ppo", "ppo-heldout-0-5-3s", "cpu"),
@@ -416,7 +417,8 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
     last = len(recorded["tasks"]) - 1
-    assert branch._fired_restarts_start(config, recorded, last) == branch._fired_restarts_start(study_config, recorded, last)
+    assert (branch._fired_restarts_start(config, recorded["tasks"], recorded, last)
+            == branch._fired_restarts_start(study_config, recorded["tasks"], recorded, last))
     identity = study_lib.study_identity(json.loads((run / "study.json").read_text()))["config"]
     assert identity["method"] == config.method  # hnppo-fc-beta0 is hnppo-fc at beta 0
     assert "hnppo" not in identity or identity["hnppo"]["beta"] == config.hnppo.beta
@@ -431,10 +433,18 @@ def test_a_branch_compares_the_attempt_a_fired_restart_would_be():
 
     progress = {"restarts": [[[6], []], [[], []], [[6], []]]}
     every3, every6 = (TrainConfig(method="hnppo", protocol=TaskProtocol(restart_every=k)) for k in (3, 6))
-    assert branch._fired_restarts_start(every3, progress, 0) != branch._fired_restarts_start(every6, progress, 0)
+    tasks = [0, 1, 2]
+    assert branch._fired_restarts_start(every3, tasks, progress, 0) != branch._fired_restarts_start(every6, tasks, progress, 0)
     hn = dataclasses.replace(every6.hnppo, task_start="previous")
     previous, earlier = (dataclasses.replace(every6, hnppo=hn, protocol=dataclasses.replace(every6.protocol, restart_source=s))
                          for s in ("previous", "earlier"))
     # position 0 has no earlier network: the same either way; position 2, attempt 1: task 1's vs task 0's
-    assert branch._fired_restarts_start(previous, progress, 1) == branch._fired_restarts_start(earlier, progress, 1)
-    assert branch._fired_restarts_start(previous, progress, 2) != branch._fired_restarts_start(earlier, progress, 2)
+    assert branch._fired_restarts_start(previous, tasks, progress, 1) == branch._fired_restarts_start(earlier, tasks, progress, 1)
+    assert branch._fired_restarts_start(previous, tasks, progress, 2) != branch._fired_restarts_start(earlier, tasks, progress, 2)
+    # by the kind of door: task 2 (a pull door) restarts at the kept previous network, task 4 (push) at its
+    # output reset, so the same fired restart is another attempt start at task 2 than under the plain source
+    by_door = dataclasses.replace(previous, protocol=dataclasses.replace(
+        previous.protocol, restart_start="previous-output-reset", pull_restart_start="previous"))
+    reset = dataclasses.replace(by_door, protocol=dataclasses.replace(by_door.protocol, pull_restart_start=None))
+    assert branch._fired_restarts_start(by_door, tasks, progress, 2) != branch._fired_restarts_start(reset, tasks, progress, 2)
+    assert branch._fired_restarts_start(by_door, [0, 1, 4], progress, 2) == branch._fired_restarts_start(reset, [0, 1, 4], progress, 2)
