@@ -359,6 +359,10 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-gated-heads-fifth-0-5-3s": ("--task-start", "embedding-gated",
                                                                "--transfer-threshold", "0.9", "--restart-source",
                                                                "previous", "--own-log-std", "--task-heads"),
+                  "compact-fc-base-gated-heads-bydoor-0-5-3s": ("--task-start", "embedding-gated",
+                                                                "--transfer-threshold", "0.9", "--own-log-std",
+                                                                "--task-heads", "--protocol",
+                                                                "adaptive-embedding-by-door"),
                   "compact-fc-base-gated-0-2-3s": ("--task-start", "embedding-gated", "--transfer-threshold", "0.9",
                                                    "--restart-source", "previous"),
                   "compact-fc-base-gated-heldout-0-5-3s": ("--task-start", "embedding-gated", "--transfer-threshold",
@@ -396,7 +400,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-fourth-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-fifth-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-heads-0-5-3s", "compact-base"),
-                                            ("hnppo-fc", "compact-fc-base-heads-fifth-0-5-3s", "compact-base")])
+                                            ("hnppo-fc", "compact-fc-base-heads-fifth-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-gated-heads-bydoor-0-5-3s", "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
@@ -412,6 +417,8 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     config = _config("--method", method, "--preset", preset, *flags)
     # A protocol field set on the command line makes the protocol the report's "custom" one.
     named_protocol = "adaptive" if preset == "cpu" else "adaptive-embedding"
+    if "--protocol" in flags:
+        named_protocol = flags[flags.index("--protocol") + 1]
     assert config.protocol.name == ("custom" if "--restart-source" in flags else named_protocol)
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
