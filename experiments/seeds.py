@@ -18,12 +18,15 @@ FOURTH_SEEDS = (1000, 1100, 1200)
 # A fifth held-out set: H16's held-out row on the fourth set informed H17 (docs/DECISIONS.md, "Tuning and
 # held-out seeds").
 FIFTH_SEEDS = (1300, 1400, 1500)
+# A sixth held-out set: H18 was drawn from every committed study's restarts, held-out rows included
+# (docs/DECISIONS.md, "Tuning and held-out seeds").
+SIXTH_SEEDS = (1600, 1700, 1800)
 
 
 def seed_group(seeds) -> str:
     """``tuning`` (all tuning seeds), ``held-out`` (none of them), ``fresh held-out`` (the second held-out
-    set's alone), ``third held-out``, ``fourth held-out`` or ``fifth held-out`` (that set's alone) or
-    ``mixed``."""
+    set's alone), ``third held-out``, ``fourth held-out``, ``fifth held-out`` or ``sixth held-out`` (that
+    set's alone) or ``mixed``."""
     seeds = set(int(s) for s in seeds)
     if seeds <= set(TUNING_SEEDS):
         return "tuning"
@@ -35,4 +38,6 @@ def seed_group(seeds) -> str:
         return "fourth held-out"
     if seeds <= set(FIFTH_SEEDS):
         return "fifth held-out"
+    if seeds <= set(SIXTH_SEEDS):
+        return "sixth held-out"
     return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"
