@@ -481,7 +481,7 @@ def paired_side(runs: list[dict]) -> dict:
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"a paired side's runs repeat a seed ({seeds}); a rerun is not a second sample")
     per_seed = _seed_readings(runs)
-    return {"label": runs[0]["label"], "folders": [r["folder"] for r in runs],
+    return {"label": runs[0]["label"], "protocol": run_protocol(runs[0]), "folders": [r["folder"] for r in runs],
             "accuracy": {s: d["accuracy"] for s, d in per_seed},
             "remembering": {s: d["remembering"] for s, d in per_seed}}
 
@@ -497,9 +497,11 @@ def paired_row(left_runs: list[dict], right_runs: list[dict]) -> str:
     left, right = paired_side(left_runs), paired_side(right_runs)
     a = paired_difference(left["accuracy"], right["accuracy"])
     rem = paired_difference(left["remembering"], right["remembering"])
-    reading = (f"{left['label'] if a['low'] > 0 else right['label']} ahead" if a["separated"]
+    # Two sides may differ in their protocol alone (H18): each names its own.
+    name = lambda s: f"{s['label']}, {s['protocol']}"  # noqa: E731
+    reading = (f"{name(left) if a['low'] > 0 else name(right)} ahead" if a["separated"]
                else f"not separated at {a['n']} seeds")
-    side = lambda s: f"{s['label']} (" + ", ".join(f"`{f}`" for f in s["folders"]) + ")"  # noqa: E731
+    side = lambda s: f"{name(s)} (" + ", ".join(f"`{f}`" for f in s["folders"]) + ")"  # noqa: E731
     on_seeds = lambda s: _iqm_cell(interval_estimates([s["accuracy"][k] for k in a["seeds"]]))  # noqa: E731
     return (f"| {side(left)} | {side(right)} | {','.join(map(str, a['seeds']))} | {on_seeds(left)} | "
             f"{on_seeds(right)} | " + " / ".join(f"{d:+.3f}" for d in a["differences"])

@@ -294,14 +294,17 @@ def test_paired_differences_read_two_configurations_seed_by_seed_and_refuse_mism
     out = tmp_path / "page.md"
     main([stored_a, tuned_a, "--paired", f"{stored_a},{stored_b}", f"{tuned_a},{tuned_b}", "--out", str(out)])
     text = out.read_text()
-    row = next(line for line in text.splitlines() if line.startswith("| ppo-stored (`"))
+    from experiments.report import run_protocol
+
+    protocol = run_protocol(load_run(Path(stored_a)))  # each side is named with its protocol
+    row = next(line for line in text.splitlines() if line.startswith(f"| ppo-stored, {protocol} (`"))
     assert "1000,1100,1200,1300,1400,1500" in row and "+0.400 / +0.300 / +0.390 / +0.100 / +0.450 / +0.490" in row
     def own_a(*folders):  # each side's own A on the shared seeds, as the report reads it
         return interval_estimates([d["accuracy"] for f in folders for d in load_run(Path(f))["metrics"]["per_seed"]])
 
     stored, tuned = own_a(stored_a, stored_b), own_a(tuned_a, tuned_b)
     assert f"| {stored['iqm']:.3f} [{stored['low']:.3f}, {stored['high']:.3f}] | {tuned['iqm']:.3f} [" in row
-    assert row.endswith("| ppo-stored ahead |") and "--paired" in text.splitlines()[2]
+    assert row.endswith(f"| ppo-stored, {protocol} ahead |") and "--paired" in text.splitlines()[2]
     side = paired_side([json.loads((tmp_path / "stored-a" / "results.json").read_text()) | {"folder": "a",
                         "label": "ppo-stored", "metrics": {"per_seed": [{"accuracy": 1, "remembering": 1}] * 3}}])
     assert side["accuracy"] == {1000: 1, 1100: 1, 1200: 1}
