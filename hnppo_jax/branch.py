@@ -79,6 +79,24 @@ def _fired_restarts_start(config, tasks, progress: dict, upto: int) -> list:
     return out
 
 
+def first_parting(old, new, tasks, progress: dict, upto: int) -> str | None:
+    """Where a study under config ``new`` would part from the one that ran ``old`` (its recorded
+    ``progress``: results.json or a checkpoint's progress) through position ``upto``: None where ``new``'s
+    schedule makes the same decisions on the recorded training success and begins every restarted attempt
+    alike (the same attempt number, start and source network), else the first difference, in one line.
+    Only the schedule and the restarts' starts are compared; the caller checks that the rest is one config."""
+    try:
+        replay_schedule(new, tasks, progress, upto)
+    except BranchError as exc:
+        return str(exc)
+    for a, b in zip(_fired_restarts_start(old, tasks, progress, upto), _fired_restarts_start(new, tasks, progress, upto)):
+        if a != b:
+            return (f"task position {a[0]} (task {tasks[a[0]]}): the restart after chunk {a[1]} began as attempt "
+                    f"{a[2]} with start {a[3]} at task {tasks[a[4]]}'s network; this one would begin as attempt "
+                    f"{b[2]} with start {b[3]} at task {tasks[b[4]]}'s")
+    return None
+
+
 def branch_study(source: Path, after: int, out: Path, config, record: dict) -> dict:
     """Seed ``out`` (empty or absent) with ``source``'s checkpoints through task position ``after``, made
     the checkpoints of the study ``record`` / ``config``; returns the record with ``branched_from`` added
