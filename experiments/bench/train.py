@@ -895,8 +895,9 @@ def run(args, config, peer_config, log=print) -> dict:
         if split["cpu_backend_in_loop_policy_steps_per_s"] else None,
         "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
         "rollout_s": _r(split["rollout_s"]), "update_s": _r(split["update_s"]),
-        "learn_batch_s": _r(split["learn_batch_s"]), "learn_shuffle_s": _r(split["learn_shuffle_s"]),
-        "learn_steps_s": _r(split["learn_steps_s"]),
+        # the update's pieces to the microsecond: a small batch's shuffle takes under 0.1 ms on a fast CPU
+        "learn_batch_s": _r(split["learn_batch_s"], 6), "learn_shuffle_s": _r(split["learn_shuffle_s"], 6),
+        "learn_steps_s": _r(split["learn_steps_s"], 6),
         "eval_s_per_update": _r(split["eval_s_per_update"]), "iteration_s": _r(split["iteration_s"]),
         "rollout_frac": _r(split["rollout_frac"]), "update_frac": _r(split["update_frac"]),
         "eval_frac": _r(split["eval_frac"]), "chunk_s_per_update": _r(split["chunk_s_per_update"]),
