@@ -119,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "adaptive-embedding (adaptive for a hypernetwork that starts a task by its embedding: "
                         "--task-start previous-embedding, e.g. the compact preset); adaptive-by-door and "
                         "adaptive-embedding-by-door (the same with the restart start chosen by the kind of door: a "
-                        "pull door keeps an earlier network whole, a push door resets it; docs/DECISIONS.md, H18). "
+                        "pull door keeps an earlier network whole, a push door resets it; docs/DECISIONS.md, H18); "
+                        "adaptive-embedding-push-reset (a chunked network with --task-heads: a push door restarts "
+                        "at the previous embedding with a fresh head, a pull door at a drawn one; H19). "
                         "Default: "
                         "the preset's (cpu: adaptive; paper, smoke: paper), or with --resume the one the study ran")
     p.add_argument("--out", required=True, type=Path, help="the study's folder (study.json, checkpoints, results)")
@@ -151,7 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pull-restart-start", choices=TASK_STARTS, default=None,
                    help="protocol override: at a door that opens toward the robot, every stall restart begins "
                         "with this start at an earlier network (restart 1 the previous task's, restart K >= 2 "
-                        "position (p - K) mod p's), and --restart-start/--restart-source rule the push doors")
+                        "position (p - K) mod p's; drawn: a new network), and --restart-start/--restart-source rule "
+                        "the push doors")
     g.add_argument("--end-task-at", type=_rate_or_off, default=None,
                    help="protocol override: end a task after the first chunk in which every seed's training "
                         "success is at least P ('off': every task runs its whole budget)")

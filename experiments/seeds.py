@@ -21,12 +21,14 @@ FIFTH_SEEDS = (1300, 1400, 1500)
 # A sixth held-out set: H18 was drawn from every committed study's restarts, held-out rows included
 # (docs/DECISIONS.md, "Tuning and held-out seeds").
 SIXTH_SEEDS = (1600, 1700, 1800)
+# A seventh held-out set: H19 was screened on the sixth set (docs/DECISIONS.md, "Tuning and held-out seeds").
+SEVENTH_SEEDS = (1900, 2000, 2100)
 
 
 def seed_group(seeds) -> str:
     """``tuning`` (all tuning seeds), ``held-out`` (none of them), ``fresh held-out`` (the second held-out
-    set's alone), ``third held-out``, ``fourth held-out``, ``fifth held-out`` or ``sixth held-out`` (that
-    set's alone) or ``mixed``."""
+    set's alone), ``third held-out``, ``fourth held-out``, ``fifth held-out``, ``sixth held-out`` or
+    ``seventh held-out`` (that set's alone) or ``mixed``."""
     seeds = set(int(s) for s in seeds)
     if seeds <= set(TUNING_SEEDS):
         return "tuning"
@@ -40,4 +42,6 @@ def seed_group(seeds) -> str:
         return "fifth held-out"
     if seeds <= set(SIXTH_SEEDS):
         return "sixth held-out"
+    if seeds <= set(SEVENTH_SEEDS):
+        return "seventh held-out"
     return "held-out" if not seeds & set(TUNING_SEEDS) else "mixed"

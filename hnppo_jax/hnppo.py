@@ -43,14 +43,16 @@ HNPPO_LOSS = PPOLossConfig(clip_eps=0.3, vf_coef=0.5, ent_coef=0.01, value_loss=
 
 UPDATE_RULES = ("paper", "output")
 TASK_STARTS = ("drawn", "previous", "previous-output-reset", "previous-shrink-perturb", "transfer-gated",
-               "previous-embedding", "embedding-gated")
+               "previous-embedding", "embedding-gated", "previous-embedding-head-reset")
 # The starts that only choose the new task's embedding (theta unchanged), so that any hypernetwork can take
 # them, a chunked one included; the others solve the output layer for the new task.
-EMBEDDING_STARTS = ("drawn", "previous-embedding", "embedding-gated")
+EMBEDDING_STARTS = ("drawn", "previous-embedding", "embedding-gated", "previous-embedding-head-reset")
 # The starts that read the previous network's measured success on the new task (train.make_agent measures it).
 GATED_STARTS = ("transfer-gated", "embedding-gated")
 # The starts that copy an earlier task's embedding, which only the paper rule trains apart.
-COPIED_EMBEDDING_STARTS = ("previous-embedding", "embedding-gated")
+COPIED_EMBEDDING_STARTS = ("previous-embedding", "embedding-gated", "previous-embedding-head-reset")
+# The starts that need task_heads: they keep the generated trunk and reset the task's own mean layer.
+HEAD_RESET_STARTS = ("previous-embedding-head-reset",)
 CRITIC_STARTS = ("previous", "reset")
 
 
@@ -100,7 +102,10 @@ class HNPPOConfig:
     rule keeps them fixed, and two tasks on one embedding cannot be held apart). ``embedding-gated``: per
     seed, ``previous-embedding`` when the previous network already does the new task (measured as for
     ``transfer-gated``), else ``drawn``: the gate of ``transfer-gated`` for a hypernetwork that starts a task
-    by its embedding alone (docs/DECISIONS.md, H13).
+    by its embedding alone (docs/DECISIONS.md, H13). ``previous-embedding-head-reset`` (``task_heads``
+    only): the previous task's embedding, so its generated trunk and critic, with the task's mean layer and
+    (``own_log_std``) log std at PPO's init: ``previous-output-reset`` for a hypernetwork that starts a task
+    by its embedding alone (docs/DECISIONS.md, H19).
     Why each start: docs/DECISIONS.md, "Task starts".
 
     ``critic_start`` (the generated critic at a new task, with a task start other than ``drawn``):
@@ -229,6 +234,9 @@ class HNPPOConfig:
         if spec.chunked and self.task_start not in EMBEDDING_STARTS:
             raise ValueError(f"HNPPOConfig: a chunked hypernetwork starts a task at an embedding ({EMBEDDING_STARTS}; "
                              f"the other starts solve the output layer for one task), not {self.task_start!r}")
+        if self.task_start in HEAD_RESET_STARTS and not self.task_heads:
+            raise ValueError(f"HNPPOConfig: task_start={self.task_start!r} resets the task's own mean layer: "
+                             "it needs task_heads=True (a generated mean layer cannot be reset on its own)")
         if self.task_start in COPIED_EMBEDDING_STARTS and self.update_rule != "paper":
             raise ValueError(f"HNPPOConfig: task_start={self.task_start!r} gives the new task the previous task's "
                              "embedding; the output rule never trains embeddings, so the two would stay one: "
@@ -449,7 +457,7 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
         kept = transfer >= config.transfer_threshold
     if config.task_start in COPIED_EMBEDDING_STARTS:
         # The draw above is made either way, so that where the gate draws the start equals 'drawn''s.
-        copy = task_id > 0 if config.task_start == "previous-embedding" else kept
+        copy = kept if config.task_start == "embedding-gated" else task_id > 0
         drawn = jnp.where(copy, state.embeddings[_source_slot(task_id, source)], drawn)
     row = jnp.where(state.embedding_initialized[task_id], state.embeddings[task_id], drawn)
     embeddings = state.embeddings.at[task_id].set(row)
@@ -466,6 +474,8 @@ def start_task(state: HNPPOState, task_id: jax.Array | int, key: jax.Array, conf
     from_source = (task_id > 0) & (config.task_start != "drawn")
     if config.task_start in COPIED_EMBEDDING_STARTS:
         from_source = copy
+    if config.task_start in HEAD_RESET_STARTS:  # the trunk is the source's, its own layers PPO's init
+        from_source = jnp.asarray(False)
     if config.task_start not in EMBEDDING_STARTS:
         if gated:
             reset_output = ~kept

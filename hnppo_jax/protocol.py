@@ -55,7 +55,8 @@ class TaskProtocol:
       pull_restart_start: at a door that opens toward the robot (a pull door, ``door_mjx.tasks``), every stall
         restart begins with this start at an earlier network: restart 1 at the previous task's, restart
         K >= 2 at position (p - K) mod p's; ``restart_start`` and ``restart_source`` then rule the push
-        doors alone (None: every door restarts alike). Why: docs/DECISIONS.md, "H18".
+        doors alone (None: every door restarts alike; ``drawn``: every pull-door restart draws a new
+        network, which reads no earlier one). Why: docs/DECISIONS.md, "H18" and "H19".
       critic_reset: a new task's critic starts at a fresh PPO init (methods that carry their critic).
 
     Methods that start a new agent at every task (ppo, hnppo-fresh) take the budgets, the early end and
@@ -145,8 +146,6 @@ class TaskProtocol:
             if start is None:
                 continue
             allowed = CARRIED_STARTS if carried else TASK_STARTS
-            if field == "pull_restart_start":  # it begins at an earlier network: a drawn one reads none
-                allowed = tuple(a for a in allowed if a != "drawn")
             if start not in allowed:
                 raise ValueError(f"protocol {self.name!r}: {method} cannot take {field}={start!r}; choose one "
                                  f"of {allowed}")
@@ -230,6 +229,8 @@ class TaskProtocol:
             from door_mjx.tasks import TASKS, check_task_id
 
             if TASKS[check_task_id(task)].opening > 0:
+                if self.pull_restart_start == "drawn":  # begins at no network, so it reads no slot
+                    return "drawn", None
                 return self.pull_restart_start, (None if attempt == 1 else (position - attempt) % position)
         restart_start = self.restart_task_start(task_start)
         if self.restart_source == "previous" or position < 1 or attempt < 1:
@@ -262,7 +263,15 @@ ADAPTIVE_BY_DOOR = dataclasses.replace(ADAPTIVE, name="adaptive-by-door", restar
                                        pull_restart_start="previous")
 ADAPTIVE_EMBEDDING_BY_DOOR = dataclasses.replace(ADAPTIVE_EMBEDDING, name="adaptive-embedding-by-door",
                                                  restart_source="previous", pull_restart_start="previous-embedding")
-PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE, ADAPTIVE_EMBEDDING, ADAPTIVE_BY_DOOR, ADAPTIVE_EMBEDDING_BY_DOOR)}
+# adaptive-embedding-push-reset (H19): a chunked network with task heads restarts at a push door from the
+# previous task's embedding with its own mean layer and log std at PPO's init (the store's output reset in an
+# embedding's terms), and at a pull door from a drawn embedding, as adaptive-embedding with
+# restart_source="previous" does at every door.
+ADAPTIVE_EMBEDDING_PUSH_RESET = dataclasses.replace(
+    ADAPTIVE_EMBEDDING, name="adaptive-embedding-push-reset", restart_source="previous",
+    restart_start="previous-embedding-head-reset", pull_restart_start="drawn")
+PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE, ADAPTIVE_EMBEDDING, ADAPTIVE_BY_DOOR, ADAPTIVE_EMBEDDING_BY_DOOR,
+                                 ADAPTIVE_EMBEDDING_PUSH_RESET)}
 
 
 def named(name: str) -> TaskProtocol:

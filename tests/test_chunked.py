@@ -443,3 +443,33 @@ def test_a_gate_that_keeps_copies_the_head_and_log_std_and_one_that_draws_starts
     s0 = start_task(hnppo_init(jax.random.PRNGKey(0), plain), 0, jax.random.PRNGKey(1), plain, transfer=0.0)
     s0 = s0.replace(log_std=jnp.full_like(s0.log_std, -0.7))
     assert float(jnp.max(jnp.abs(start_task(s0, 1, jax.random.PRNGKey(2), plain, transfer=0.95).log_std))) == 0.0
+
+
+def test_a_head_reset_start_keeps_the_previous_trunk_and_starts_the_head_and_log_std_at_ppos_init():
+    """previous-embedding-head-reset (H19): the new task's embedding is the previous task's (so its
+    generated trunk and critic), its own mean layer and log std are those a drawn start gets (PPO's init,
+    from the same key), not the previous task's; it needs task heads."""
+    from hnppo_jax.hnppo import HNPPOConfig, hnppo_init, start_task, task_params
+
+    cfg = HNPPOConfig(generated_critic=False, hypernet_hidden=(64, 64), chunk_size=256, base_vector=True,
+                      hnet_init="torch", task_start="previous-embedding-head-reset", lr=1e-2, task_heads=True,
+                      own_log_std=True)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    heads = jax.tree_util.tree_map(lambda a: a.at[0].add(0.3), state.heads)
+    state = state.replace(heads=heads, log_std=jnp.full_like(state.log_std, -0.7))
+    prev, _ = task_params(state, 0, cfg)
+    reset = start_task(state, 1, jax.random.PRNGKey(2), cfg)
+    now, _ = task_params(reset, 1, cfg)
+    np.testing.assert_array_equal(reset.embeddings[1], state.embeddings[0])
+    np.testing.assert_allclose(now["hidden_0"]["weight"], prev["hidden_0"]["weight"], rtol=1e-6)
+    drawn_cfg = dataclasses.replace(cfg, task_start="drawn")
+    drew, _ = task_params(start_task(state, 1, jax.random.PRNGKey(2), drawn_cfg), 1, drawn_cfg)
+    np.testing.assert_array_equal(now["mean"]["weight"], drew["mean"]["weight"])
+    assert not np.allclose(now["mean"]["weight"], prev["mean"]["weight"])
+    assert float(jnp.max(jnp.abs(now["log_std"]))) == 0.0 and float(jnp.max(jnp.abs(now["mean"]["bias"]))) == 0.0
+    # a source other than the previous slot: that slot's embedding
+    s1 = start_task(reset, 1, jax.random.PRNGKey(3), cfg)
+    two = start_task(s1, 2, jax.random.PRNGKey(4), cfg, source=0)
+    np.testing.assert_array_equal(two.embeddings[2], state.embeddings[0])
+    with pytest.raises(ValueError, match="needs task_heads=True"):
+        dataclasses.replace(cfg, task_heads=False)

@@ -39,8 +39,11 @@ def test_named_protocols_are_frozen():
     assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING_BY_DOOR) == {
         **dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING), "name": "adaptive-embedding-by-door",
         "restart_source": "previous", "pull_restart_start": "previous-embedding"}
+    assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING_PUSH_RESET) == {
+        **dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING), "name": "adaptive-embedding-push-reset",
+        "restart_source": "previous", "restart_start": "previous-embedding-head-reset", "pull_restart_start": "drawn"}
     assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive", "adaptive-embedding", "adaptive-by-door",
-                                           "adaptive-embedding-by-door"}
+                                           "adaptive-embedding-by-door", "adaptive-embedding-push-reset"}
     # the cpu preset's budgets, and the smoke preset's, rounded to whole chunks
     assert ADAPTIVE.budgets((144,) * 6, 12) == (144, 144, 240, 192, 168, 168)
     assert ADAPTIVE.budgets((2,) * 6, 1) == (2, 2, 3, 3, 2, 2)
@@ -123,6 +126,17 @@ def test_restarts_by_the_kind_of_door_keep_a_network_at_a_pull_door_and_reset_it
     with pytest.raises(ValueError, match="restarts by the kind of door: restart_plan needs the task id"):
         emb.restart_plan("embedding-gated", 2, 1)
     assert ADAPTIVE.restart_plan("previous", 2, 2) == ("previous", 0)
+    # H19: a drawn pull-door restart reads no earlier slot; the push doors take the head reset
+    push = protocol_lib.named("adaptive-embedding-push-reset")
+    assert {push.restart_plan("embedding-gated", p, k, task=t) for p in (1, 3) for k in (1, 2) for t in range(4)} == {
+        ("drawn", None)}
+    assert {push.restart_plan("embedding-gated", p, k, task=t) for p in (1, 4) for k in (1, 2) for t in (4, 5)} == {
+        ("previous-embedding-head-reset", None)}
+    heads = ["--method", "hnppo-fc", "--preset", "compact-base", "--task-start", "embedding-gated"]
+    assert _config(*heads, "--task-heads", "--own-log-std", "--protocol", "adaptive-embedding-push-reset"
+                   ).protocol == push
+    with pytest.raises(SystemExit):  # the head reset needs task heads, refused before anything is built
+        _config(*heads, "--protocol", "adaptive-embedding-push-reset")
     # the CLI: the named entries, the flag, and what each method refuses
     assert _config("--method", "ppo-stored", "--protocol", "adaptive-by-door").protocol == store
     flagged = _config("--method", "ppo-stored", "--restart-source", "previous", "--pull-restart-start", "previous")
@@ -340,8 +354,8 @@ def test_report_tables_by_protocol_and_the_stored_network_row(tmp_path):
 def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():
     """A report's columns are split by seed group, so a run on the second held-out set sits apart from one
     on the first (docs/DECISIONS.md, "Tuning and held-out seeds")."""
-    from experiments.seeds import (FIFTH_SEEDS, FOURTH_SEEDS, FRESH_SEEDS, HELD_OUT_SEEDS, SIXTH_SEEDS, THIRD_SEEDS,
-                                  TUNING_SEEDS, seed_group)
+    from experiments.seeds import (FIFTH_SEEDS, FOURTH_SEEDS, FRESH_SEEDS, HELD_OUT_SEEDS, SEVENTH_SEEDS,
+                                   SIXTH_SEEDS, THIRD_SEEDS, TUNING_SEEDS, seed_group)
 
     assert seed_group(TUNING_SEEDS) == "tuning" and seed_group([1]) == "tuning"
     assert seed_group(HELD_OUT_SEEDS) == "held-out" and seed_group(FRESH_SEEDS) == "fresh held-out"
@@ -351,6 +365,7 @@ def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():
     assert seed_group(FOURTH_SEEDS) == "fourth held-out" and seed_group([1000, 700]) == "held-out"
     assert seed_group(FIFTH_SEEDS) == "fifth held-out" and seed_group([1300, 1000]) == "held-out"
     assert seed_group(SIXTH_SEEDS) == "sixth held-out" and seed_group([1600, 1300]) == "held-out"
+    assert seed_group(SEVENTH_SEEDS) == "seventh held-out" and seed_group([2100, 1800]) == "held-out"
     sets = [set(TUNING_SEEDS), set(HELD_OUT_SEEDS), set(FRESH_SEEDS), set(THIRD_SEEDS), set(FOURTH_SEEDS),
-            set(FIFTH_SEEDS)]
+            set(FIFTH_SEEDS), set(SIXTH_SEEDS), set(SEVENTH_SEEDS)]
     assert sum(map(len, sets)) == len(set().union(*sets))  # no seed in two sets
