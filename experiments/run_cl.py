@@ -430,7 +430,7 @@ def resolve_protocol(args, method: str):
     """The study's TaskProtocol: ``--protocol`` (default adaptive; with --resume and no --protocol, the one
     recorded in --out), as ``method`` takes it, with the override flags applied (then named by
     :func:`hnppo_jax.protocol.identify`: ``custom`` unless it equals a named one). ValueError, one line."""
-    from hnppo_jax.protocol import identify, named
+    from hnppo_jax.protocol import RESTART_OFF, identify, named
 
     if args.no_schedule:
         raise ValueError("--no-schedule is gone: the task protocol is chosen with --protocol (paper: the preset's "
@@ -455,9 +455,7 @@ def resolve_protocol(args, method: str):
         changes["end_task_at"] = None
         changes.setdefault("carry_budget", False)
     if changes.get("restart_every") == 0:  # a restart turned off takes its settings with it
-        changes.update({k: v for k, v in (("restart_check", "last"), ("restart_start", None),
-                                         ("restart_source", "previous"), ("pull_restart_start", None))
-                        if k not in changes})
+        changes.update({k: v for k, v in RESTART_OFF.items() if k not in changes})
     if not changes:
         return protocol
     protocol = dataclasses.replace(protocol, name="custom", **changes)

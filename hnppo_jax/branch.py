@@ -144,10 +144,9 @@ def branch_study(source: Path, after: int, out: Path, config, record: dict) -> d
     progress.setdefault("restarts", [[[] for _ in range(n_seeds)] for _ in range(progress["done_tasks"])])
     progress.setdefault("task_chunks", [_task_chunks(old, src["tasks"][q], progress["curves"][q])
                                         for q in range(progress["done_tasks"])])
-    if (_fired_restarts_start(old, record["tasks"], progress, after)
-            != _fired_restarts_start(config, record["tasks"], progress, after)):
-        raise BranchError(f"--branch-from {source}: a stall restart fired by position {after} that this study "
-                          "would begin otherwise (another attempt number, start or source network)")
+    parting = first_parting(old, config, record["tasks"], progress, after)
+    if parting is not None:
+        raise BranchError(f"--branch-from {source}, through position {after}: {parting}")
     task_chunks, restarts = replay_schedule(config, record["tasks"], progress, after)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise BranchError(f"--out {out} is not an empty folder; a branch starts a new study")

@@ -15,6 +15,7 @@ records the protocol it ran (study.json, results.json), so it resumes with it. W
 from __future__ import annotations
 
 import dataclasses
+from types import MappingProxyType
 
 from hnppo_jax.methods import FINETUNE_METHODS, FRESH_CRITIC, FRESH_PER_TASK
 
@@ -23,6 +24,11 @@ RESTART_CHECKS = ("last", "window-best")
 # The task starts a restart may begin with: the names of hnppo.TASK_STARTS that a fine-tuning agent with
 # stored networks can take too (hnppo_jax.train.make_agent).
 CARRIED_STARTS = ("previous", "previous-output-reset", "previous-shrink-perturb")
+# The stall restart's settings at their off values: what a protocol without restarts holds (RESTART_OFF),
+# and the part of it that only a restart from an earlier network reads (START_OFF: a method with a new agent
+# per task holds these).
+START_OFF = MappingProxyType({"restart_start": None, "restart_source": "previous", "pull_restart_start": None})
+RESTART_OFF = MappingProxyType({"restart_check": "last", **START_OFF})
 
 
 def _rate(name, value, low_open: bool) -> None:
@@ -103,8 +109,7 @@ class TaskProtocol:
         if self.restart_source not in RESTART_SOURCES:
             raise ValueError(f"restart_source must be one of {RESTART_SOURCES}, got {self.restart_source!r}")
         if not self.restart_every:
-            for field, off in (("restart_check", "last"), ("restart_start", None), ("restart_source", "previous"),
-                               ("pull_restart_start", None)):
+            for field, off in RESTART_OFF.items():
                 if getattr(self, field) != off:
                     raise ValueError(f"{field} is part of the stall restart: set restart_every too")
         if not isinstance(self.critic_reset, bool):
@@ -117,7 +122,7 @@ class TaskProtocol:
         restart from and no critic to reset, so those fields go to their off values (the name stays)."""
         p = dataclasses.replace(self, critic_reset=False) if method in FRESH_CRITIC else self
         if method in FRESH_PER_TASK:
-            p = dataclasses.replace(p, restart_start=None, restart_source="previous", pull_restart_start=None)
+            p = dataclasses.replace(p, **START_OFF)
         return p
 
     def check_method(self, method: str, task_start: str) -> None:
@@ -127,7 +132,7 @@ class TaskProtocol:
             raise ValueError(f"protocol {self.name!r}: {method}'s critic is new at every task already, so it "
                              "cannot take critic_reset=True")
         if method in FRESH_PER_TASK:
-            for field, off in (("restart_start", None), ("restart_source", "previous"), ("pull_restart_start", None)):
+            for field, off in START_OFF.items():
                 if getattr(self, field) != off:
                     raise ValueError(f"protocol {self.name!r}: {method} starts a new agent at every task (a "
                                      f"restart is a new agent too), so it cannot take {field}={getattr(self, field)!r}")
