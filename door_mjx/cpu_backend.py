@@ -1,10 +1,14 @@
-"""MuJoCo C physics inside a compiled JAX program: `jax.pure_callback` into a batched `mujoco.rollout`.
+"""MuJoCo C physics inside a compiled JAX program: a native XLA FFI call, or `jax.pure_callback` into a
+batched `mujoco.rollout`.
 
 Why: on CPU, MJX-JAX pays for every contact slot on every step and runs many small XLA kernels; MuJoCo C
 pays only for active contacts. The env's `step` calls `BatchedMujocoPhysics.step` for one env; under
-`jax.vmap` (a batch of envs, and seeds on top) the callback receives the whole batch at once
-(`vmap_method="broadcast_all"`), flattens the leading axes and steps every env in one multithreaded
-rollout.
+`jax.vmap` (a batch of envs, and seeds on top) the call receives the whole batch at once
+(`vmap_method="broadcast_all"`), flattens the leading axes and steps every env on a few threads.
+
+Two ways in, the same numbers bit for bit (tests/test_backends.py): the native step (door_mjx/native,
+compiled on first use) takes XLA's buffers in C and calls Python only when an env's world changed; the
+callback runs this module's host step on every policy step. The native step is used where it builds.
 
 Each env slot of the flattened batch has its own MjModel, a copy of the scene's model with that env's
 world written in (`scene.apply_worlds_mujoco`, the same fields and values as the MJX models). A world is
@@ -24,8 +28,11 @@ up; the env's finiteness and speed checks then see a restarted (finite) state, n
 
 from __future__ import annotations
 
+import ctypes
 import os
 import threading
+import traceback
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +41,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from door_mjx import scene as scene_lib
+from door_mjx.native import NativeBuildError
 
 _START_TIME = 1.0  # rollouts start here; a time below it means MuJoCo reset the simulation
 
@@ -46,8 +54,11 @@ def _as_slice(idx: np.ndarray):
 
 
 class BatchedMujocoPhysics:
+    """``native``: step through the native FFI call (door_mjx/native, the same numbers without the Python
+    callback on every step); False: the callback into mujoco.rollout; None: native where it builds."""
+
     def __init__(self, mj_model: mujoco.MjModel, ids: scene_lib.SceneIds, physics: scene_lib.PhysicsConfig,
-                 reward_substep: int, threads: int = 0, ways: int | None = None):
+                 reward_substep: int, threads: int = 0, ways: int | None = None, native: bool | None = None):
         self.base = mj_model
         self.ids = ids
         self.physics = physics
@@ -66,6 +77,40 @@ class BatchedMujocoPhysics:
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self._nstate = mujoco.mj_stateSize(mj_model, self._spec)
         self._qpos_idx, self._qvel_idx = self._state_layout()
+        self.native = self._native_handle() if native is not False else None
+        if native and self.native is None:
+            raise NativeBuildError(self._native_error)
+
+    def _native_handle(self):
+        """The native step's physics object (None where the library cannot be built: the callback path)."""
+        from door_mjx import native
+
+        try:
+            lib = native.load()
+        except native.NativeBuildError as exc:
+            self._native_error = str(exc)
+            warnings.warn(f"door_mjx: the native physics step is unavailable, stepping through the callback "
+                          f"(the same numbers, slower): {str(exc).splitlines()[0]}", stacklevel=3)
+            return None
+        idx = lambda sl, k: (ctypes.c_int * k)(*np.arange(self._nstate)[sl].tolist())  # noqa: E731
+        # The C side keeps the callback's address: it lives as long as this object, which the env holds.
+        self._sync_fn = native.SYNC_FN(self._native_sync)
+        return int(lib.door_physics_new(self.base._address, self.physics.substeps, self.reward_substep,
+                                        self.threads, idx(self._qpos_idx, self.base.nq),
+                                        idx(self._qvel_idx, self.base.nv), self._time_idx, self._sync_fn))
+
+    def _native_sync(self, worlds, n, width, out) -> int:
+        """Called from C when a world row changed: rewrite what changed (`_sync_worlds`, the callback path's
+        code) and write every env's MjModel address. Returns 0, or 1 after printing the error (an exception
+        cannot cross into C)."""
+        try:
+            flat = np.ctypeslib.as_array(worlds, (n, width)).copy()
+            models = self._sync_worlds(flat)
+            np.ctypeslib.as_array(out, (n,))[:] = [m._address for m in models]
+            return 0
+        except Exception:  # noqa: BLE001 - reported, then the call fails with XLA's error
+            traceback.print_exc()
+            return 1
 
     def _state_layout(self):
         # Where qpos and qvel sit inside MuJoCo's full-physics state vector, read off MuJoCo itself.
@@ -199,6 +244,15 @@ class BatchedMujocoPhysics:
         leaves, treedef = jax.tree_util.tree_flatten(world)
         self._world_layout = (treedef, [(jnp.shape(x), jnp.result_type(x)) for x in leaves])
         nq, nv = self.base.nq, self.base.nv
+        if self.native is not None:
+            from door_mjx import native
+
+            packed = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves])
+            shapes = (jax.ShapeDtypeStruct((nq,), jnp.float32), jax.ShapeDtypeStruct((nq,), jnp.float32),
+                      jax.ShapeDtypeStruct((nv,), jnp.float32), jax.ShapeDtypeStruct((), jnp.bool_))
+            call = jax.ffi.ffi_call(native.TARGET, shapes, vmap_method="broadcast_all")
+            return call(packed, *(jnp.asarray(x, jnp.float32) for x in (qpos, qvel, ctrl)),
+                        handle=np.int64(self.native))
         packed = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves]
                                  + [jnp.ravel(x).astype(jnp.float32) for x in (qpos, qvel, ctrl)])
         shapes = (jax.ShapeDtypeStruct((nq,), jnp.float32), jax.ShapeDtypeStruct((nq,), jnp.float32),

@@ -114,7 +114,9 @@ class EnvState:
 class DoorEnv:
     """Holds the compiled-once scene; `reset` and `step` are pure functions of their arguments."""
 
-    def __init__(self, config: EnvConfig = EnvConfig()):
+    def __init__(self, config: EnvConfig = EnvConfig(), native: bool | None = None):
+        """``native`` (MuJoCo C backend): the native FFI step (True), the callback (False), or the native
+        step where it builds (None); the numbers are the same (door_mjx.cpu_backend)."""
         self.config = config
         self.backend = config.resolved_backend()
         self.mj_model, self.ids = scene_lib.build_model(config.physics)
@@ -122,7 +124,7 @@ class DoorEnv:
         self._cpu = None
         if self.backend == "mujoco":
             self._cpu = cpu_backend.BatchedMujocoPhysics(self.mj_model, self.ids, config.physics,
-                                                         config.reward_substep, config.threads)
+                                                         config.reward_substep, config.threads, native=native)
 
     # -- pieces -----------------------------------------------------------------------------------------
     @property

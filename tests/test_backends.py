@@ -26,6 +26,52 @@ def cbatched(cenv):
     return jax.jit(jax.vmap(cenv.reset, in_axes=(0, 0, 0))), jax.jit(jax.vmap(cenv.step))
 
 
+@pytest.fixture(scope="module")
+def callback_env():
+    """The callback path (jax.pure_callback into mujoco.rollout), for the tests of its host side."""
+    env = DoorEnv(EnvConfig(backend="mujoco"), native=False)
+    return env, jax.jit(jax.vmap(env.reset, in_axes=(0, 0, 0))), jax.jit(jax.vmap(env.step))
+
+
+def test_the_native_step_gives_the_callbacks_numbers(cenv, callback_env):
+    """The native FFI step and the callback step give the same numbers bit for bit, over an episode's end
+    and its reset onto new worlds, with random actions beyond the action box, an env started from a NaN
+    velocity and one from a huge one (MuJoCo resets both; each counts one nonfinite reset)."""
+    assert cenv._cpu.native is not None and callback_env[0]._cpu.native is None
+    n = 8
+    out = {}
+    for name, env in (("native", cenv), ("callback", callback_env[0])):
+        reset = jax.jit(jax.vmap(env.reset))
+        step = jax.jit(jax.vmap(lambda s, a: env.auto_reset_step(s, a, 0)[0]))
+        s = reset(jax.random.split(jax.random.PRNGKey(0), n), jnp.arange(n) % 6, jnp.arange(n))
+        s = s.replace(data=s.data.replace(qvel=s.data.qvel.at[4, 1].set(jnp.nan).at[6, 2].set(1e9)))
+        key, rows = jax.random.PRNGKey(1), []
+        for _ in range(env.config.episode_length + 4):
+            key, sub = jax.random.split(key)
+            s = step(s, jax.random.uniform(sub, (n, ACTION_DIM), minval=-1.5, maxval=1.5))
+            rows.append(np.concatenate([np.asarray(s.obs), np.asarray(s.reward)[:, None],
+                                        np.asarray(s.metrics["nonfinite_resets"])[:, None]], 1))
+        out[name] = np.stack(rows)
+    np.testing.assert_array_equal(out["native"], out["callback"])
+    assert out["native"][:, :, -1].sum(0).tolist() == [0, 0, 0, 0, 1, 0, 1, 0]
+    assert np.all(np.isfinite(out["native"]))
+
+
+def test_the_native_step_is_refused_with_its_reason_and_otherwise_falls_back(monkeypatch, tmp_path):
+    """Without a compiler the native step cannot be built: asked for, it raises NativeBuildError naming
+    the cause before anything is compiled; by default the env warns and takes the callback path."""
+    from door_mjx import native
+
+    monkeypatch.setenv("DOOR_MJX_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "compiler", lambda: None)
+    monkeypatch.setattr(native, "load", native.load.__wrapped__)  # past the process's cached library
+    with pytest.raises(native.NativeBuildError, match="no C[+][+] compiler found"):
+        DoorEnv(EnvConfig(backend="mujoco"), native=True)
+    with pytest.warns(UserWarning, match="stepping through the callback"):
+        env = DoorEnv(EnvConfig(backend="mujoco"))
+    assert env._cpu.native is None and not any(tmp_path.iterdir())
+
+
 def test_auto_backend_is_mujoco_on_cpu():
     assert jax.default_backend() != "cpu" or EnvConfig().resolved_backend() == "mujoco"
     with pytest.raises(ValueError):
@@ -170,10 +216,10 @@ def test_sharded_callers_keep_their_worlds_in_their_own_model_copies(monkeypatch
     np.testing.assert_array_equal(np.asarray(b2.obs), np.asarray(one_step(one_step(shard_b, act), act).obs))
 
 
-def test_a_world_crosses_the_callback_packed_and_comes_back_exact(cenv, cbatched):
+def test_a_world_crosses_the_callback_packed_and_comes_back_exact(callback_env):
     """The step packs each env's world, state and action into one float32 row: unpacked on the host, the
     world is the env's own, integer labels as integers, and a single-world slot is written once."""
-    reset, step = cbatched
+    cenv, reset, step = callback_env
     s = reset(jax.random.split(jax.random.PRNGKey(3), 6), ALL_TASKS, jnp.arange(6))
     step(s, jnp.zeros((6, ACTION_DIM)))
     phys = cenv._cpu
@@ -187,10 +233,10 @@ def test_a_world_crosses_the_callback_packed_and_comes_back_exact(cenv, cbatched
     assert phys._unpack_world(row).task == 5
 
 
-def test_host_buffers_serve_each_batch_size_on_its_own(cenv, cbatched):
+def test_host_buffers_serve_each_batch_size_on_its_own(callback_env):
     """The rollout's host arrays are kept per batch size: a batch of 2 stepped between two batches of 6
     leaves the 6-batch's numbers as a fresh physics object gives them."""
-    reset, step = cbatched
+    cenv, reset, step = callback_env
     a = jnp.full((6, ACTION_DIM), 0.4, jnp.float32)
     s6 = reset(jax.random.split(jax.random.PRNGKey(5), 6), ALL_TASKS, jnp.arange(6))
     s2 = reset(jax.random.split(jax.random.PRNGKey(6), 2), ALL_TASKS[:2], jnp.arange(2) + 50)
@@ -198,7 +244,7 @@ def test_host_buffers_serve_each_batch_size_on_its_own(cenv, cbatched):
     step(s2, a[:2])
     again = step(s6, a)
     np.testing.assert_array_equal(np.asarray(first.obs), np.asarray(again.obs))
-    fresh = DoorEnv(EnvConfig(backend="mujoco"))
+    fresh = DoorEnv(EnvConfig(backend="mujoco"), native=False)
     np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(fresh.step))(s6, a).obs), np.asarray(first.obs))
     assert {2, 6} <= set(cenv._cpu._bufs)
 

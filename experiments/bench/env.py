@@ -60,7 +60,8 @@ def main(argv=None):
     from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
 
     env = DoorEnv(EnvConfig(backend="mjx"))
-    cpu_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads))
+    cpu_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads))  # the native step where it builds
+    callback_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads), native=False)
     sub = env.config.physics.substeps
     slots = scene.contact_slots(env.base_model)
     print(f"device: {jax.devices()[0].device_kind}; contact slots: {slots}; policy step = {sub} x "
@@ -80,24 +81,31 @@ def main(argv=None):
         mjx_t, compile_s = _time_calls(lambda: jax.block_until_ready(run(states, actions)), args.repeats)
         mjx_rate = b * args.steps / mjx_t
 
-        lim = cpu_limits(cpu_env, b, args.steps, args.repeats, per_step_calls=b == args.train_batch)
+        lim = cpu_limits(cpu_env, b, args.steps, args.repeats, per_step_calls=b == args.train_batch,
+                         callback_env=callback_env if b == args.train_batch else None)
         cb_rate, cb_compile, c_rate, c_calls_rate = lim["cpu_backend"], lim["cpu_backend_compile_s"], lim["raw"], \
             lim["raw_per_step_calls"]
         c_calls_default = lim["raw_per_step_calls_default_chunk"]
         results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s, cb=cb_rate, cb_compile=cb_compile,
-                          c_calls=c_calls_rate, c_calls_default=c_calls_default, c_carried=lim["raw_carried_calls"])
+                          c_calls=c_calls_rate, c_calls_default=c_calls_default, c_carried=lim["raw_carried_calls"],
+                          callback=lim["callback_backend"])
         print(f"batch {b:5d}: MJX {mjx_rate:8.0f} policy steps/s (compile {compile_s:5.1f} s) | raw MuJoCo C "
               f"({args.threads} threads) {c_rate:8.0f} ({c_rate / mjx_rate:5.1f}x) | CPU backend in the scan "
               f"{cb_rate:8.0f} ({cb_rate / mjx_rate:5.1f}x MJX, compile {cb_compile:4.1f} s)", flush=True)
 
-    prof = profile_cpu_step(cpu_env, args.train_batch, args.steps, args.repeats)
+    prof = profile_cpu_step(callback_env, args.train_batch, args.steps, args.repeats)
+    native_prof = profile_native_step(cpu_env, args.train_batch, args.steps, args.repeats)
     r = results[args.train_batch]
     print(f"batch {args.train_batch}: raw MuJoCo C called once per policy step {r['c_calls']:8.0f} policy steps/s "
           f"({r['c_calls'] / r['c_calls_default']:.2f}x mujoco's default chunk size); CPU backend over raw "
           f"{r['cb'] / r['c']:.2f}; raw calls carrying the trajectory {r['c_carried']:8.0f} "
           f"({r['c_carried'] / r['c']:.2f}x the one call; CPU backend over them {r['cb'] / r['c_carried']:.2f})",
           flush=True)
-    print("one policy step of the CPU backend (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
+    print(f"native step over the callback step {r['cb'] / r['callback']:.2f} (callback over raw "
+          f"{r['callback'] / r['c']:.2f})", flush=True)
+    print("one policy step through the callback (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
+          flush=True)
+    print("one policy step through the native step (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in native_prof.items()),
           flush=True)
     print(json.dumps({
         "device": jax.devices()[0].device_kind,
@@ -114,6 +122,11 @@ def main(argv=None):
         "raw_mujoco_policy_steps_per_s": round(r["c"], 1),
         "raw_mujoco_per_step_calls_policy_steps_per_s": round(r["c_calls"], 1),
         "cpu_backend_over_raw": round(r["cb"] / r["c"], 3),
+        "native_step": cpu_env._cpu.native is not None,
+        "callback_backend_policy_steps_per_s": round(r["callback"], 1),
+        "callback_over_raw": round(r["callback"] / r["c"], 3),
+        "native_over_callback": round(r["cb"] / r["callback"], 3),
+        "native_profile_ms": {k: round(v, 4) for k, v in native_prof.items()},
         "cpu_backend_over_raw_per_step_calls": round(r["cb"] / r["c_calls"], 3),
         "raw_per_step_calls_default_chunk_policy_steps_per_s": round(r["c_calls_default"], 1),
         "raw_carried_calls_policy_steps_per_s": round(r["c_carried"], 1),
@@ -198,11 +211,14 @@ def backend_program(env, batch: int, steps: int):
     return step_scan(env), states, actions
 
 
-def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True) -> dict:
+def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True,
+               callback_env=None) -> dict:
     """Policy steps/s of ``batch`` envs (task i % 6, world i) on the CPU backend and its limits, with the
     same worlds and held random actions: ``cpu_backend`` (the env's step in a jitted, vmapped ``steps``-step
     scan), ``raw`` (`mujoco.rollout` over per-env MjModels, one call for the ``steps`` policy steps) and
-    ``raw_per_step_calls`` (:func:`raw_per_step_calls`; None unless ``per_step_calls``)."""
+    ``raw_per_step_calls`` (:func:`raw_per_step_calls`; None unless ``per_step_calls``). With
+    ``callback_env`` (the same env stepping through the callback), ``callback_backend`` too, its calls
+    alternated with ``cpu_env``'s so that the two share the machine's state (None without it)."""
     import jax
     import mujoco
     import numpy as np
@@ -214,6 +230,15 @@ def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bo
     sub = cpu_env.config.physics.substeps
     run_cpu, states, actions = backend_program(cpu_env, batch, steps)
     cb_t, cb_compile = _time_calls(lambda: jax.block_until_ready(run_cpu(states, actions)), repeats)
+    callback = None
+    if callback_env is not None:
+        run_callback = step_scan(callback_env)
+        jax.block_until_ready(run_callback(states, actions))
+        mine, theirs = [cb_t], []
+        for _ in range(repeats):
+            theirs.append(_time_calls(lambda: jax.block_until_ready(run_callback(states, actions)), 1)[0])
+            mine.append(_time_calls(lambda: jax.block_until_ready(run_cpu(states, actions)), 1)[0])
+        cb_t, callback = statistics.median(mine), batch * steps / statistics.median(theirs)
 
     worlds = jax.tree.map(np.asarray, states.world)
     models = []
@@ -244,7 +269,7 @@ def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bo
         calls, calls_default, carried = (batch * steps / statistics.median(t) for t in (mine, default, carry_t))
     return {"cpu_backend": batch * steps / cb_t, "cpu_backend_compile_s": cb_compile, "raw": batch * steps / c_t,
             "raw_per_step_calls": calls, "raw_per_step_calls_default_chunk": calls_default,
-            "raw_carried_calls": carried}
+            "raw_carried_calls": carried, "callback_backend": callback}
 
 
 def raw_per_step_calls(models, datas, init, ctrl, substeps, chunk_size=None, carry=None):
@@ -283,31 +308,55 @@ def _raw_runner(threads: int):
     return rollout.Rollout(nthread=threads if threads > 1 else 0)
 
 
+def _per_step_ms(env, states, actions, steps: int, repeats: int, physics_step=None) -> float:
+    """Milliseconds per policy step of :func:`step_scan` (median of ``repeats`` calls after a warm-up), with
+    ``physics_step`` patched in for the env's physics while it is traced and timed."""
+    import jax
+
+    phys = env._cpu
+    saved = phys.step
+    phys.step = physics_step or saved
+    try:
+        run = step_scan(env)
+        jax.block_until_ready(run(states, actions))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(states, actions))
+            times.append(time.perf_counter() - t0)
+    finally:
+        phys.step = saved
+    return statistics.median(times) / steps * 1e3
+
+
+def profile_native_step(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
+    """Milliseconds per policy step of ``batch`` envs through the native step: the whole step, the JAX side
+    (the physics replaced by :func:`stand_in_physics`) and the difference, the native call with its
+    physics (ValueError for an env on the callback path)."""
+    if env._cpu.native is None:
+        raise ValueError("profile_native_step times the native step; this env steps through the callback")
+    states, actions = bench_inputs(env, batch, steps)
+    total = _per_step_ms(env, states, actions, steps, repeats)
+    jax_ms = _per_step_ms(env, states, actions, steps, repeats, stand_in_physics(env))
+    return {"total": total, "jax_side": jax_ms, "native_call": max(total - jax_ms, 0.0)}
+
+
 def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, float]:
-    """Milliseconds per policy step of ``batch`` envs on the CPU backend, split into its pieces (see the
-    module docstring). Each piece is a median over ``repeats`` timed calls of a jitted ``steps``-step scan;
-    the host pieces are timed inside the real step's calls by wrapping the physics object's methods."""
+    """Milliseconds per policy step of ``batch`` envs on the CPU backend's callback path, split into its
+    pieces (see the module docstring). Each piece is a median over ``repeats`` timed calls of a jitted
+    ``steps``-step scan; the host pieces are timed inside the real step's calls by wrapping the physics
+    object's methods (ValueError for an env on the native step, which has no such pieces)."""
     import jax
     import numpy as np
 
     phys = env._cpu
+    if phys.native is not None:
+        raise ValueError("profile_cpu_step splits the callback step; build the env with native=False")
     nq, nv = env.mj_model.nq, env.mj_model.nv
     states, actions = bench_inputs(env, batch, steps)
 
     def per_step_ms(physics_step) -> float:
-        saved = phys.step
-        phys.step = physics_step
-        try:
-            run = step_scan(env)
-            jax.block_until_ready(run(states, actions))
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(run(states, actions))
-                times.append(time.perf_counter() - t0)
-        finally:
-            phys.step = saved
-        return statistics.median(times) / steps * 1e3
+        return _per_step_ms(env, states, actions, steps, repeats, physics_step)
 
     def no_op_host(packed):
         lead = packed.shape[:-1]

@@ -19,7 +19,8 @@ round, medians over ``--repeats`` rounds, so every ratio is taken under one load
 policy step of the whole batch and, last, a JSON line with ``auto_reset_over_env_step``,
 ``rollout_over_env_step`` (inverse throughputs: > 1 is slower), ``worlds_written_per_call`` (the models the
 CPU backend rewrote in one call of each piece) and ``world_sync_ms_per_step`` (the time inside the backend's
-world sync, the cache check and the rewrites, per policy step of each real piece).
+Python world sync, the cache check and the rewrites, per policy step of each real piece; the native step
+checks the worlds in C and calls it only when one changed, so there the plain step reads 0).
 """
 
 from __future__ import annotations
