@@ -85,6 +85,9 @@ class BatchedMujocoPhysics:
         """The native step's physics object (None where the library cannot be built: the callback path)."""
         from door_mjx import native
 
+        if jax.default_backend() != "cpu":  # the FFI target is the CPU's; a callback reaches any device
+            self._native_error = f"the native step runs in CPU programs, not {jax.default_backend()}'s"
+            return None
         try:
             lib = native.load()
         except native.NativeBuildError as exc:
