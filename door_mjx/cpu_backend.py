@@ -8,7 +8,8 @@ pays only for active contacts. The env's `step` calls `BatchedMujocoPhysics.step
 
 Two ways in, the same numbers bit for bit (tests/test_backends.py): the native step (door_mjx/native,
 compiled on first use) takes XLA's buffers in C and calls Python only when an env's world changed; the
-callback runs this module's host step on every policy step. The native step is used where it builds.
+callback runs this module's host step on every policy step. The native step is used where it builds
+(1.2x the callback's throughput here: docs/BENCHMARKS.md, "The native step").
 
 Each env slot of the flattened batch has its own MjModel, a copy of the scene's model with that env's
 world written in (`scene.apply_worlds_mujoco`, the same fields and values as the MJX models). A world is
@@ -54,8 +55,9 @@ def _as_slice(idx: np.ndarray):
 
 
 class BatchedMujocoPhysics:
-    """``native``: step through the native FFI call (door_mjx/native, the same numbers without the Python
-    callback on every step); False: the callback into mujoco.rollout; None: native where it builds."""
+    """``native``: True steps through the native FFI call (door_mjx/native, the same numbers without the
+    Python callback on every step); False the callback into mujoco.rollout; None (the default) the native
+    call where it builds, else the callback with a warning."""
 
     def __init__(self, mj_model: mujoco.MjModel, ids: scene_lib.SceneIds, physics: scene_lib.PhysicsConfig,
                  reward_substep: int, threads: int = 0, ways: int | None = None, native: bool | None = None):

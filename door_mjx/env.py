@@ -116,7 +116,7 @@ class DoorEnv:
 
     def __init__(self, config: EnvConfig = EnvConfig(), native: bool | None = None):
         """``native`` (MuJoCo C backend): the native FFI step (True), the callback (False), or the native
-        step where it builds (None); the numbers are the same (door_mjx.cpu_backend)."""
+        step where it builds (None, the default); the numbers are the same (door_mjx.cpu_backend)."""
         self.config = config
         self.backend = config.resolved_backend()
         self.mj_model, self.ids = scene_lib.build_model(config.physics)

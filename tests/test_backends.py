@@ -18,7 +18,8 @@ ALL_TASKS = jnp.arange(6)
 
 @pytest.fixture(scope="module")
 def cenv():
-    return DoorEnv(EnvConfig(backend="mujoco"))
+    """The native step: the tests below hold for it and for the callback (their numbers are one)."""
+    return DoorEnv(EnvConfig(backend="mujoco"), native=True)
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,8 @@ def test_the_native_step_gives_the_callbacks_numbers(cenv, callback_env):
 
 def test_the_native_step_is_refused_with_its_reason_and_otherwise_falls_back(monkeypatch, tmp_path):
     """Without a compiler the native step cannot be built: asked for, it raises NativeBuildError naming
-    the cause before anything is compiled; by default the env warns and takes the callback path."""
+    the cause before anything is compiled; by default (native=None, where it builds) the env warns and
+    takes the callback path."""
     from door_mjx import native
 
     monkeypatch.setenv("DOOR_MJX_CACHE", str(tmp_path))

@@ -35,24 +35,24 @@ def test_profile_splits_a_step_and_leaves_the_physics_as_it_was():
 
 
 def test_cpu_limits_measure_the_backend_and_raw_mujoco_on_the_same_batch():
-    env = DoorEnv(EnvConfig(backend="mujoco", threads=1))
-    callback = DoorEnv(EnvConfig(backend="mujoco", threads=1), native=False)
-    lim = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, callback_env=callback)
+    native = DoorEnv(EnvConfig(backend="mujoco", threads=1), native=True)
+    env = DoorEnv(EnvConfig(backend="mujoco", threads=1), native=False)
+    lim = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, native_env=native)
     assert set(lim) == {"cpu_backend", "cpu_backend_compile_s", "raw", "raw_per_step_calls",
-                        "raw_per_step_calls_default_chunk", "raw_carried_calls", "callback_backend"}
-    assert lim["callback_backend"] > 0
+                        "raw_per_step_calls_default_chunk", "raw_carried_calls", "native_backend"}
+    assert lim["native_backend"] > 0
     # the native step's profile: the whole step, its JAX side and the call; the callback's profile refuses it
-    prof = bench_env.profile_native_step(env, batch=2, steps=2, repeats=1)
+    prof = bench_env.profile_native_step(native, batch=2, steps=2, repeats=1)
     assert set(prof) == {"total", "jax_side", "native_call"} and prof["total"] > 0
     assert prof["native_call"] == max(prof["total"] - prof["jax_side"], 0.0)
-    for fn, other in ((bench_env.profile_cpu_step, env), (bench_env.profile_native_step, callback)):
+    for fn, other in ((bench_env.profile_cpu_step, native), (bench_env.profile_native_step, env)):
         with pytest.raises(ValueError, match="native"):
             fn(other, batch=2, steps=2, repeats=1)
     assert all(lim[k] > 0 for k in ("cpu_backend", "raw", "raw_per_step_calls", "raw_per_step_calls_default_chunk",
                                     "raw_carried_calls"))
     off = bench_env.cpu_limits(env, batch=2, steps=2, repeats=1, per_step_calls=False)
     assert all(off[k] is None for k in ("raw_per_step_calls", "raw_per_step_calls_default_chunk", "raw_carried_calls",
-                                        "callback_backend"))
+                                        "native_backend"))
 
 
 def test_carried_raw_calls_follow_the_one_call_trajectory_and_plain_ones_restart():
@@ -96,11 +96,12 @@ def test_rollout_step_profile_times_every_piece_with_and_without_the_physics(cap
     # Episodes as long as a call: the carried pieces meet a new world in every slot at every call, as the
     # trainer's rollouts do; the env's plain step never resets.
     assert out["worlds_written_per_call"] == {"env_step": 0, "auto_reset": 3, "rollout": 3}
-    # The carried pieces' calls meet new worlds and sync them; the native step checks the worlds in C and
-    # calls the Python sync only for a changed one, so the plain step never does.
+    # The carried pieces' calls meet new worlds and sync them; the native step (the default where it builds)
+    # checks the worlds in C and calls the Python sync only for a changed one, so its plain step never does.
     sync = out["world_sync_ms_per_step"]
     assert set(sync) == set(rollout_step.PIECES) and all(math.isfinite(v) and v >= 0 for v in sync.values())
-    assert sync["auto_reset"] > 0 and sync["rollout"] > 0 and sync["env_step"] == 0.0
+    assert sync["auto_reset"] > 0 and sync["rollout"] > 0
+    assert (sync["env_step"] == 0.0) == out["native_step"]
     assert json_last_line(capsys.readouterr().out) == out
     assert out["machine"] == json.loads(json.dumps(machine_info()))  # the figure names its machine
     with pytest.raises(SystemExit):

@@ -112,7 +112,7 @@ void StepEnv(Physics& p, mjData* d, double* state, const Batch& b, int64_t e) {
 ffi::Error StepImpl(ffi::Buffer<ffi::F32> worlds, ffi::Buffer<ffi::F32> qpos, ffi::Buffer<ffi::F32> qvel,
                     ffi::Buffer<ffi::F32> ctrl, ffi::ResultBuffer<ffi::F32> q_reward,
                     ffi::ResultBuffer<ffi::F32> qpos_out, ffi::ResultBuffer<ffi::F32> qvel_out,
-                    ffi::ResultBuffer<ffi::PRED> diverged, int64_t handle) {
+                    ffi::ResultBuffer<ffi::PRED> diverged, ffi::ThreadPool pool, int64_t handle) {
   Physics& p = *reinterpret_cast<Physics*>(handle);
   int64_t n = static_cast<int64_t>(qpos.element_count()) / p.nq;
   if (n < 1 || static_cast<int64_t>(qvel.element_count()) != n * p.nv ||
@@ -136,22 +136,32 @@ ffi::Error StepImpl(ffi::Buffer<ffi::F32> worlds, ffi::Buffer<ffi::F32> qpos, ff
   }
   Batch b{qpos.typed_data(), qvel.typed_data(), ctrl.typed_data(), q_reward->typed_data(),
           qpos_out->typed_data(), qvel_out->typed_data(), diverged->typed_data()};
-  // Two jobs per thread, pulled in order from one counter: a job is a run of consecutive envs.
+  // Two jobs per thread, pulled in order from one counter: a job is a run of consecutive envs. The helpers
+  // run on XLA's own thread pool (threads already running, where a new thread would wait for a core); the
+  // caller takes jobs too, so the batch finishes even if no helper starts. A helper that starts after the
+  // last job was taken touches only the shared counters it owns a reference to.
   int threads = static_cast<int>(std::min<int64_t>(p.threads, n));
   int64_t chunk = std::max<int64_t>(1, (n + 2 * threads - 1) / (2 * threads));
   int64_t jobs = (n + chunk - 1) / chunk;
-  std::atomic<int64_t> next{0};
-  auto work = [&](int tid) {
-    for (int64_t j = next++; j < jobs; j = next++) {
+  struct Counters {
+    std::atomic<int64_t> next{0}, done{0};
+  };
+  auto counters = std::make_shared<Counters>();
+  Physics* pp = &p;
+  const Batch* bp = &b;
+  auto work = [pp, bp, n, chunk, jobs](Counters& c, int tid) {
+    for (int64_t j = c.next++; j < jobs; j = c.next++) {
       for (int64_t e = j * chunk; e < std::min(n, (j + 1) * chunk); e++) {
-        StepEnv(p, p.datas[tid], p.state.data() + tid * p.nstate, b, e);
+        StepEnv(*pp, pp->datas[tid], pp->state.data() + tid * pp->nstate, *bp, e);
       }
+      c.done++;
     }
   };
-  std::vector<std::thread> pool;
-  for (int t = 1; t < threads; t++) pool.emplace_back(work, t);
-  work(0);
-  for (auto& t : pool) t.join();
+  for (int t = 1; t < threads; t++) {
+    pool.Schedule([counters, work, t]() { work(*counters, t); });
+  }
+  work(*counters, 0);
+  while (counters->done.load() < jobs) std::this_thread::yield();
   return ffi::Error::Success();
 }
 
@@ -192,4 +202,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DoorMjxStep, StepImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>()
+                                  .Ctx<ffi::ThreadPool>()
                                   .Attr<int64_t>("handle"));

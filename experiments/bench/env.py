@@ -60,8 +60,9 @@ def main(argv=None):
     from door_mjx.env import ACTION_DIM, DoorEnv, EnvConfig
 
     env = DoorEnv(EnvConfig(backend="mjx"))
-    cpu_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads))  # the native step where it builds
-    callback_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads), native=False)
+    # cpu_backend_*: the callback (the figures before the native step); native_*: the native step
+    cpu_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads), native=False)
+    native_env = DoorEnv(EnvConfig(backend="mujoco", threads=args.threads))  # native where it builds
     sub = env.config.physics.substeps
     slots = scene.contact_slots(env.base_model)
     print(f"device: {jax.devices()[0].device_kind}; contact slots: {slots}; policy step = {sub} x "
@@ -82,27 +83,29 @@ def main(argv=None):
         mjx_rate = b * args.steps / mjx_t
 
         lim = cpu_limits(cpu_env, b, args.steps, args.repeats, per_step_calls=b == args.train_batch,
-                         callback_env=callback_env if b == args.train_batch else None)
+                         native_env=native_env if b == args.train_batch and native_env._cpu.native else None)
         cb_rate, cb_compile, c_rate, c_calls_rate = lim["cpu_backend"], lim["cpu_backend_compile_s"], lim["raw"], \
             lim["raw_per_step_calls"]
         c_calls_default = lim["raw_per_step_calls_default_chunk"]
         results[b] = dict(mjx=mjx_rate, c=c_rate, compile_s=compile_s, cb=cb_rate, cb_compile=cb_compile,
                           c_calls=c_calls_rate, c_calls_default=c_calls_default, c_carried=lim["raw_carried_calls"],
-                          callback=lim["callback_backend"])
+                          native=lim["native_backend"])
         print(f"batch {b:5d}: MJX {mjx_rate:8.0f} policy steps/s (compile {compile_s:5.1f} s) | raw MuJoCo C "
               f"({args.threads} threads) {c_rate:8.0f} ({c_rate / mjx_rate:5.1f}x) | CPU backend in the scan "
               f"{cb_rate:8.0f} ({cb_rate / mjx_rate:5.1f}x MJX, compile {cb_compile:4.1f} s)", flush=True)
 
-    prof = profile_cpu_step(callback_env, args.train_batch, args.steps, args.repeats)
-    native_prof = profile_native_step(cpu_env, args.train_batch, args.steps, args.repeats)
+    prof = profile_cpu_step(cpu_env, args.train_batch, args.steps, args.repeats)
+    native_prof = (profile_native_step(native_env, args.train_batch, args.steps, args.repeats)
+                   if native_env._cpu.native else {})
     r = results[args.train_batch]
     print(f"batch {args.train_batch}: raw MuJoCo C called once per policy step {r['c_calls']:8.0f} policy steps/s "
           f"({r['c_calls'] / r['c_calls_default']:.2f}x mujoco's default chunk size); CPU backend over raw "
           f"{r['cb'] / r['c']:.2f}; raw calls carrying the trajectory {r['c_carried']:8.0f} "
           f"({r['c_carried'] / r['c']:.2f}x the one call; CPU backend over them {r['cb'] / r['c_carried']:.2f})",
           flush=True)
-    print(f"native step over the callback step {r['cb'] / r['callback']:.2f} (callback over raw "
-          f"{r['callback'] / r['c']:.2f})", flush=True)
+    if r["native"]:
+        print(f"native step over the callback step {r['native'] / r['cb']:.2f} (native over raw "
+              f"{r['native'] / r['c']:.2f})", flush=True)
     print("one policy step through the callback (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
           flush=True)
     print("one policy step through the native step (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in native_prof.items()),
@@ -122,10 +125,9 @@ def main(argv=None):
         "raw_mujoco_policy_steps_per_s": round(r["c"], 1),
         "raw_mujoco_per_step_calls_policy_steps_per_s": round(r["c_calls"], 1),
         "cpu_backend_over_raw": round(r["cb"] / r["c"], 3),
-        "native_step": cpu_env._cpu.native is not None,
-        "callback_backend_policy_steps_per_s": round(r["callback"], 1),
-        "callback_over_raw": round(r["callback"] / r["c"], 3),
-        "native_over_callback": round(r["cb"] / r["callback"], 3),
+        "native_policy_steps_per_s": r["native"] and round(r["native"], 1),
+        "native_over_raw": r["native"] and round(r["native"] / r["c"], 3),
+        "native_over_callback": r["native"] and round(r["native"] / r["cb"], 3),
         "native_profile_ms": {k: round(v, 4) for k, v in native_prof.items()},
         "cpu_backend_over_raw_per_step_calls": round(r["cb"] / r["c_calls"], 3),
         "raw_per_step_calls_default_chunk_policy_steps_per_s": round(r["c_calls_default"], 1),
@@ -212,13 +214,13 @@ def backend_program(env, batch: int, steps: int):
 
 
 def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bool = True,
-               callback_env=None) -> dict:
+               native_env=None) -> dict:
     """Policy steps/s of ``batch`` envs (task i % 6, world i) on the CPU backend and its limits, with the
     same worlds and held random actions: ``cpu_backend`` (the env's step in a jitted, vmapped ``steps``-step
     scan), ``raw`` (`mujoco.rollout` over per-env MjModels, one call for the ``steps`` policy steps) and
     ``raw_per_step_calls`` (:func:`raw_per_step_calls`; None unless ``per_step_calls``). With
-    ``callback_env`` (the same env stepping through the callback), ``callback_backend`` too, its calls
-    alternated with ``cpu_env``'s so that the two share the machine's state (None without it)."""
+    ``native_env`` (the same env on the other way in, e.g. the native step), ``native_backend`` too, its
+    calls alternated with ``cpu_env``'s so that the two share the machine's state (None without it)."""
     import jax
     import mujoco
     import numpy as np
@@ -230,15 +232,15 @@ def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bo
     sub = cpu_env.config.physics.substeps
     run_cpu, states, actions = backend_program(cpu_env, batch, steps)
     cb_t, cb_compile = _time_calls(lambda: jax.block_until_ready(run_cpu(states, actions)), repeats)
-    callback = None
-    if callback_env is not None:
-        run_callback = step_scan(callback_env)
-        jax.block_until_ready(run_callback(states, actions))
+    other = None
+    if native_env is not None:
+        run_other = step_scan(native_env)
+        jax.block_until_ready(run_other(states, actions))
         mine, theirs = [cb_t], []
         for _ in range(repeats):
-            theirs.append(_time_calls(lambda: jax.block_until_ready(run_callback(states, actions)), 1)[0])
+            theirs.append(_time_calls(lambda: jax.block_until_ready(run_other(states, actions)), 1)[0])
             mine.append(_time_calls(lambda: jax.block_until_ready(run_cpu(states, actions)), 1)[0])
-        cb_t, callback = statistics.median(mine), batch * steps / statistics.median(theirs)
+        cb_t, other = statistics.median(mine), batch * steps / statistics.median(theirs)
 
     worlds = jax.tree.map(np.asarray, states.world)
     models = []
@@ -269,7 +271,7 @@ def cpu_limits(cpu_env, batch: int, steps: int, repeats: int, per_step_calls: bo
         calls, calls_default, carried = (batch * steps / statistics.median(t) for t in (mine, default, carry_t))
     return {"cpu_backend": batch * steps / cb_t, "cpu_backend_compile_s": cb_compile, "raw": batch * steps / c_t,
             "raw_per_step_calls": calls, "raw_per_step_calls_default_chunk": calls_default,
-            "raw_carried_calls": carried, "callback_backend": callback}
+            "raw_carried_calls": carried, "native_backend": other}
 
 
 def raw_per_step_calls(models, datas, init, ctrl, substeps, chunk_size=None, carry=None):

@@ -19,8 +19,9 @@ round, medians over ``--repeats`` rounds, so every ratio is taken under one load
 policy step of the whole batch and, last, a JSON line with ``auto_reset_over_env_step``,
 ``rollout_over_env_step`` (inverse throughputs: > 1 is slower), ``worlds_written_per_call`` (the models the
 CPU backend rewrote in one call of each piece) and ``world_sync_ms_per_step`` (the time inside the backend's
-Python world sync, the cache check and the rewrites, per policy step of each real piece; the native step
-checks the worlds in C and calls it only when one changed, so there the plain step reads 0).
+Python world sync, the cache check and the rewrites, per policy step of each real piece; the native step,
+the default where it builds, checks the worlds in C and calls it only when one changed, so there the plain
+step reads 0; ``native_step`` says which way the env steps).
 """
 
 from __future__ import annotations
@@ -139,6 +140,7 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
             "ms_per_step": ms,
             "worlds_written_per_call": {k: statistics.median(v) for k, v in written.items()},
             "world_sync_ms_per_step": {k: round(statistics.median(v) / steps * 1e3, 4) for k, v in synced.items()},
+            "native_step": all(e._cpu.native is not None for e in envs.values()),
             "auto_reset_over_env_step": round(ms["auto_reset"] / ms["env_step"], 3),
             "rollout_over_env_step": round(ms["rollout"] / ms["env_step"], 3),
             "jax_rollout_over_jax_env_step": round(ms["jax_rollout"] / ms["jax_env_step"], 3)}
