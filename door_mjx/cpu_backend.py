@@ -249,17 +249,14 @@ class BatchedMujocoPhysics:
         leaves, treedef = jax.tree_util.tree_flatten(world)
         self._world_layout = (treedef, [(jnp.shape(x), jnp.result_type(x)) for x in leaves])
         nq, nv = self.base.nq, self.base.nv
-        if self.native is not None:
-            from door_mjx import native
-
-            packed = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves])
-            shapes = (jax.ShapeDtypeStruct((nq,), jnp.float32), jax.ShapeDtypeStruct((nq,), jnp.float32),
-                      jax.ShapeDtypeStruct((nv,), jnp.float32), jax.ShapeDtypeStruct((), jnp.bool_))
-            call = jax.ffi.ffi_call(native.TARGET, shapes, vmap_method="broadcast_all")
-            return call(packed, *(jnp.asarray(x, jnp.float32) for x in (qpos, qvel, ctrl)),
-                        handle=np.int64(self.native))
-        packed = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves]
-                                 + [jnp.ravel(x).astype(jnp.float32) for x in (qpos, qvel, ctrl)])
+        world_row = [jnp.ravel(x).astype(jnp.float32) for x in leaves]
+        state = [jnp.ravel(x).astype(jnp.float32) for x in (qpos, qvel, ctrl)]
         shapes = (jax.ShapeDtypeStruct((nq,), jnp.float32), jax.ShapeDtypeStruct((nq,), jnp.float32),
                   jax.ShapeDtypeStruct((nv,), jnp.float32), jax.ShapeDtypeStruct((), jnp.bool_))
+        if self.native is not None:  # XLA passes buffers to C without a per-argument cost: no packing
+            from door_mjx import native
+
+            call = jax.ffi.ffi_call(native.TARGET, shapes, vmap_method="broadcast_all")
+            return call(jnp.concatenate(world_row), *state, handle=np.int64(self.native))
+        packed = jnp.concatenate(world_row + state)
         return jax.pure_callback(self._host_step, shapes, packed, vmap_method="broadcast_all")

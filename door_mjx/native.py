@@ -54,7 +54,7 @@ def build_command(out: Path) -> list[str]:
     cxx = compiler()
     if cxx is None:
         raise NativeBuildError("no C++ compiler found ($CXX, c++, g++, clang++): the native physics step needs "
-                               "one; use the callback path (EnvConfig(native=False)) without it")
+                               "one; use the callback path (DoorEnv(config, native=False)) without it")
     ffi_inc, mj_inc, lib, _, _ = _paths()
     return [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-I", str(ffi_inc), "-I",
             str(mj_inc), str(SOURCE), "-o", str(out), str(lib), f"-Wl,-rpath,{lib.parent}", "-lpthread"]

@@ -108,8 +108,9 @@ def main(argv=None):
               f"{r['native'] / r['c']:.2f})", flush=True)
     print("one policy step through the callback (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in prof.items()),
           flush=True)
-    print("one policy step through the native step (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in native_prof.items()),
-          flush=True)
+    if native_prof:
+        print("one policy step through the native step (ms): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in native_prof.items()), flush=True)
     print(json.dumps({
         "device": jax.devices()[0].device_kind,
         "machine": machine_info(),
