@@ -354,18 +354,19 @@ def test_report_tables_by_protocol_and_the_stored_network_row(tmp_path):
 def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():
     """A report's columns are split by seed group, so a run on the second held-out set sits apart from one
     on the first (docs/DECISIONS.md, "Tuning and held-out seeds")."""
-    from experiments.seeds import (FIFTH_SEEDS, FOURTH_SEEDS, FRESH_SEEDS, HELD_OUT_SEEDS, SEVENTH_SEEDS,
-                                   SIXTH_SEEDS, THIRD_SEEDS, TUNING_SEEDS, seed_group)
+    from experiments.seeds import (EIGHTH_SEEDS, FRESH_SEEDS, HELD_OUT_SEEDS, SEED_SETS, SEVENTH_SEEDS,
+                                   THIRD_SEEDS, TUNING_SEEDS, seed_group)
 
     assert seed_group(TUNING_SEEDS) == "tuning" and seed_group([1]) == "tuning"
     assert seed_group(HELD_OUT_SEEDS) == "held-out" and seed_group(FRESH_SEEDS) == "fresh held-out"
     assert seed_group([100, 400]) == "held-out"  # both held out, from two sets
     assert seed_group([1, 100]) == "mixed"
     assert seed_group(THIRD_SEEDS) == "third held-out" and seed_group([700, 400]) == "held-out"
-    assert seed_group(FOURTH_SEEDS) == "fourth held-out" and seed_group([1000, 700]) == "held-out"
-    assert seed_group(FIFTH_SEEDS) == "fifth held-out" and seed_group([1300, 1000]) == "held-out"
-    assert seed_group(SIXTH_SEEDS) == "sixth held-out" and seed_group([1600, 1300]) == "held-out"
     assert seed_group(SEVENTH_SEEDS) == "seventh held-out" and seed_group([2100, 1800]) == "held-out"
-    sets = [set(TUNING_SEEDS), set(HELD_OUT_SEEDS), set(FRESH_SEEDS), set(THIRD_SEEDS), set(FOURTH_SEEDS),
-            set(FIFTH_SEEDS), set(SIXTH_SEEDS), set(SEVENTH_SEEDS)]
+    assert seed_group(EIGHTH_SEEDS) == "eighth held-out" and seed_group([2200, 2100]) == "held-out"
+    assert seed_group([2400]) == "eighth held-out" and seed_group([2500]) == "held-out"
+    for name, members in SEED_SETS.items():
+        assert seed_group(members) == name and seed_group(members[:1]) == name
+    assert list(SEED_SETS)[-1] == "eighth held-out"  # the newest set last
+    sets = [set(members) for members in SEED_SETS.values()]
     assert sum(map(len, sets)) == len(set().union(*sets))  # no seed in two sets
