@@ -41,6 +41,7 @@ from hnppo_jax import evaluate as evaluate_lib
 from hnppo_jax.hnppo import (GATED_STARTS, HNPPOConfig, hnppo_init, make_head_session, make_update_step, start_task,
                              task_params)
 from hnppo_jax.networks import actor_apply, critic_apply, gaussian_log_prob, gaussian_sample
+from hnppo_jax.permutation import permutation
 from hnppo_jax.ppo import (PPOBatch, RewardNormalizerState, compute_gae, normalize_advantages,
                            reward_normalizer_init, reward_normalizer_update)
 from hnppo_jax.ppo_agent import (PPOAgentConfig, finetune_begin, finetune_params, hn_layout_init,
@@ -438,7 +439,7 @@ def epoch_minibatches(config: TrainConfig, batch: PPOBatch, key: jax.Array) -> t
     n_mb = config.minibatches
     mb_size = config.batch_size // n_mb
     key, k_perm = jax.random.split(key)
-    perm = jax.random.permutation(k_perm, config.batch_size)
+    perm = permutation(k_perm, config.batch_size)  # jax.random.permutation's numbers, faster on CPU
     return key, jax.tree_util.tree_map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
 
 

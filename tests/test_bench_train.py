@@ -96,7 +96,8 @@ POSITIVE = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_en
             "cpu_backend_in_loop_policy_steps_per_s", "learn_batch_s", "learn_shuffle_s",
             "update_step_ms", "update_step_bytes", "machine_copy_gbps", "update_step_floor_ms",
             "update_step_over_floor", "update_step_min_bytes", "update_step_over_fused_floor", "ppo_update_step_ms",
-            "update_step_over_ppo", "update_program_s", "update_program_over_pieces", "chunk_over_update_program")
+            "update_step_over_ppo", "update_program_s", "update_program_over_pieces", "chunk_over_update_program",
+            "train_over_env_in_loop")
 REQUIRED = ("env_policy_steps_per_s", "train_policy_steps_per_s", "train_over_env", "compiles_for_six_tasks",
             "compile_s", "update_cost_task5_over_task0", "wall_3_seeds_over_1", "brax_policy_steps_per_s",
             "ours_over_brax", "rollout_s", "update_s", "eval_s_per_update", "rollout_frac", "update_frac",
@@ -125,6 +126,8 @@ def test_tiny_end_to_end(capsys):
     assert out["rollout_over_cpu_backend"] == pytest.approx(
         out["env_policy_steps_per_s"] / out["cpu_backend_in_loop_policy_steps_per_s"], rel=1e-2)
     assert out["rollout_frac"] + out["update_frac"] + out["eval_frac"] == pytest.approx(1.0, abs=1e-3)
+    assert out["train_over_env_in_loop"] == pytest.approx(
+        out["rollout_s"] / (out["chunk_s_per_update"] + out["eval_s_per_update"]), rel=1e-2)
     # the overhead's split: one update as one program against its pieces, and the chunk against it
     assert out["update_program_over_pieces"] == pytest.approx(
         out["update_program_s"] / (out["rollout_s"] + out["update_s"]), rel=5e-2)

@@ -254,3 +254,26 @@ def test_ppo_agent_step_and_nan_skip(tiny_batch):
     for a, b in zip(jax.tree_util.tree_leaves((skipped.actor, skipped.critic, skipped.opt_state)),
                     jax.tree_util.tree_leaves((new.actor, new.critic, new.opt_state))):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_epoch_permutation_is_jaxs_own_numbers():
+    """hnppo_jax.permutation draws jax.random.permutation's numbers with single-operand sorts, so the
+    committed studies' minibatches are unchanged: across sizes (one round and two), keys, the seeds' vmap
+    and the trainer's batch; its stable argsort orders ties by index as numpy's stable sort does."""
+    from hnppo_jax.permutation import MAX_N, permutation, stable_argsort_u32
+
+    perm = jax.jit(permutation, static_argnums=1)
+    for n in (1, 7, 1000, 16384):
+        for seed in range(2):
+            key = jax.random.key(seed)
+            np.testing.assert_array_equal(perm(key, n), jax.random.permutation(key, n))
+    keys = jax.random.split(jax.random.key(5), 3)
+    np.testing.assert_array_equal(jax.jit(jax.vmap(lambda k: permutation(k, 4096)))(keys),
+                                  jax.vmap(lambda k: jax.random.permutation(k, 4096))(keys))
+    tied = jax.random.randint(jax.random.key(1), (3000,), 0, 40).astype(jnp.uint32)  # every key repeats
+    np.testing.assert_array_equal(stable_argsort_u32(tied), np.argsort(np.asarray(tied), kind="stable"))
+    np.testing.assert_array_equal(jax.lax.sort_key_val(tied, jnp.arange(3000))[1], stable_argsort_u32(tied))
+    with pytest.raises(ValueError, match="at most 65536"):
+        stable_argsort_u32(jnp.zeros(MAX_N + 1, jnp.uint32))
+    big = jax.random.key(2)  # above MAX_N: jax's own
+    np.testing.assert_array_equal(permutation(big, MAX_N + 3), jax.random.permutation(big, MAX_N + 3))

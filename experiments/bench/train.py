@@ -29,6 +29,9 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    the evaluation of phase 1 amortized over ``eval_every`` updates. For HN-PPO the update is timed at task 0 and at task 5
    (after the starts of tasks 0..5, so the regularizer has five earlier tasks) in alternation:
    ``update_cost_task5_over_task0`` (null for ppo, ppo-finetune and hnppo-fresh, which always trains slot 0).
+   ``train_over_env_in_loop`` is the rollout over the chunk per update (both timed here, from one carry)
+   plus phase 1's evaluation per update: ``train_over_env`` divides phase 1's first chunks of task 0 by a
+   rollout timed later, from a later policy, and the physics' cost moves with the policy.
 3. **Seeds**: run_cl's chunk program (seeds vmapped inside) on ``--seeds`` stacked seeds against the 1-seed
    chunk, the two timed alternately (``wall_3_seeds_over_1``).
 3b. **One minibatch step** (issue 13): the agent's step alone, at task 5 for HN-PPO (five earlier tasks
@@ -514,6 +517,10 @@ def phase_split(config, study_res, repeats, log):
     up_ref = res["update_s_task5"] if up5_t else update_s
     res["head_per_step_over_session"] = res["update_s_head_per_step"] / up_ref if legacy_t else None
     res["overhead_s_per_update"] = res["chunk_s_per_update"] - rollout_s - update_s
+    # Training over the env with both taken from the same carry in this loop: the study phase's chunks run
+    # from a task's start, and the physics' cost moves with the policy (docs/BENCHMARKS.md, "train_over_env
+    # from one state").
+    res["train_over_env_in_loop"] = rollout_s / (res["chunk_s_per_update"] + eval_s_per_update)
     # the overhead in two: joining rollout and learn in one program, and the scan over eval_every updates
     res["update_program_s"] = _median(whole_t)
     res["update_program_over_pieces"] = res["update_program_s"] / (rollout_s + update_s)
@@ -525,7 +532,8 @@ def phase_split(config, study_res, repeats, log):
             f"timed beside it ({res['cpu_backend_in_loop_policy_steps_per_s']:.0f})")
     log(f"  per update: rollout {rollout_s:.3f} s ({res['rollout_frac']:.0%}), update {update_s:.3f} s "
         f"({res['update_frac']:.0%}), evaluation {eval_s_per_update:.3f} s ({res['eval_frac']:.0%}); the chunk "
-        f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s)")
+        f"takes {res['chunk_s_per_update']:.3f} s per update (overhead {res['overhead_s_per_update']:+.3f} s); "
+        f"with the evaluation, the rollout over the chunk {res['train_over_env_in_loop']:.2f}")
     log(f"  one update as one program (rollout and learn joined, no scan over updates) {res['update_program_s']:.3f} s: "
         f"{res['update_program_over_pieces']:.2f}x its pieces apart; the chunk per update "
         f"{res['chunk_over_update_program']:.2f}x it")
@@ -885,6 +893,7 @@ def run(args, config, peer_config, log=print) -> dict:
         "env_policy_steps_per_s": _r(split["env_policy_steps_per_s"], 1),
         "train_policy_steps_per_s": _r(train_rate, 1),
         "train_over_env": _r(train_rate / split["env_policy_steps_per_s"]),
+        "train_over_env_in_loop": _r(split["train_over_env_in_loop"]),
         "cpu_backend_policy_steps_per_s": _r(split["cpu_backend_policy_steps_per_s"], 1),
         "raw_mujoco_policy_steps_per_s": _r(split["raw_mujoco_policy_steps_per_s"], 1),
         "cpu_backend_over_raw": _r(split["cpu_backend_policy_steps_per_s"] / split["raw_mujoco_policy_steps_per_s"])
