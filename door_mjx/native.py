@@ -30,6 +30,7 @@ class NativeBuildError(RuntimeError):
     """The native step could not be built or loaded; the message says why and what was run."""
 
 
+@functools.cache  # the installed packages' paths and versions: asked three times on a first load
 def _paths():
     import jax
     import jaxlib
