@@ -565,15 +565,14 @@ def phase_seeds(config, study_res, n_seeds, repeats, log):
     clog.start()
     study.chunk.lower(carry, slot, 0).compile()
     compile_s = sum(d for _, d, _ in clog.events)
-    # The 1-seed chunk (its program compiled in phase 1; the first seed's carry, output dropped) alternates
-    # with the n-seed one, so that their ratio is taken under one load.
+    # The 1-seed chunk (its program compiled in phase 1; the first seed's carry) alternates with the n-seed
+    # one, so that their ratio is taken under one load. Both start from their task-0 carries at every call
+    # (outputs dropped): the physics' cost moves with the policy, so a carry that went on would compare a
+    # trained policy's steps with an untrained one's.
     times, times_1 = [], []
     for _ in range(repeats):
         times_1.append(_timed(study.chunk, carries[0], slot, 0)[1])
-        t0 = time.perf_counter()
-        carry, m = study.chunk(carry, slot, 0)
-        _block((carry, m))
-        times.append(time.perf_counter() - t0)
+        times.append(_timed(study.chunk, carry, slot, 0)[1])
     events = clog.stop()
     chunk_n, chunk_1 = _median(times), _median(times_1)
     ratio = chunk_n / chunk_1
