@@ -376,6 +376,12 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-gated-heads-pushreset-sixth-0-5-3s": (
                       "--task-start", "embedding-gated", "--transfer-threshold", "0.9", "--own-log-std",
                       "--task-heads", "--protocol", "adaptive-embedding-push-reset"),
+                  "compact-fc-base-gated-heads-eighth-0-5-3s": ("--task-start", "embedding-gated",
+                                                                "--transfer-threshold", "0.9", "--restart-source",
+                                                                "previous", "--own-log-std", "--task-heads"),
+                  "compact-fc-base-gated-heads-pushreset-eighth-0-5-3s": (
+                      "--task-start", "embedding-gated", "--transfer-threshold", "0.9", "--own-log-std",
+                      "--task-heads", "--protocol", "adaptive-embedding-push-reset"),
                   "compact-fc-base-gated-heads-sixth-0-5-3s": ("--task-start", "embedding-gated",
                                                                "--transfer-threshold", "0.9", "--restart-source",
                                                                "previous", "--own-log-std", "--task-heads"),
@@ -427,6 +433,9 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                              "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-seventh-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-pushreset-seventh-0-5-3s",
+                                             "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-gated-heads-eighth-0-5-3s", "compact-base"),
+                                            ("hnppo-fc", "compact-fc-base-gated-heads-pushreset-eighth-0-5-3s",
                                              "compact-base")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
