@@ -436,7 +436,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                              "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-eighth-0-5-3s", "compact-base"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-pushreset-eighth-0-5-3s",
-                                             "compact-base")])
+                                             "compact-base"),
+                                            ("ppo-stored", "ppo-stored-eighth-0-5-3s", "cpu")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
