@@ -902,13 +902,14 @@ def run(args, config, peer_config, log=print) -> dict:
         "rollout_over_cpu_backend": _r(split["env_policy_steps_per_s"] / split["cpu_backend_in_loop_policy_steps_per_s"])
         if split["cpu_backend_in_loop_policy_steps_per_s"] else None,
         "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
-        "rollout_s": _r(split["rollout_s"]), "update_s": _r(split["update_s"]),
+        # the iteration's pieces to the microsecond, so that ratios of them hold for a tiny config's
+        "rollout_s": _r(split["rollout_s"], 6), "update_s": _r(split["update_s"], 6),
         # the update's pieces to the microsecond: a small batch's shuffle takes under 0.1 ms on a fast CPU
         "learn_batch_s": _r(split["learn_batch_s"], 6), "learn_shuffle_s": _r(split["learn_shuffle_s"], 6),
         "learn_steps_s": _r(split["learn_steps_s"], 6),
-        "eval_s_per_update": _r(split["eval_s_per_update"]), "iteration_s": _r(split["iteration_s"]),
+        "eval_s_per_update": _r(split["eval_s_per_update"], 6), "iteration_s": _r(split["iteration_s"], 6),
         "rollout_frac": _r(split["rollout_frac"]), "update_frac": _r(split["update_frac"]),
-        "eval_frac": _r(split["eval_frac"]), "chunk_s_per_update": _r(split["chunk_s_per_update"]),
+        "eval_frac": _r(split["eval_frac"]), "chunk_s_per_update": _r(split["chunk_s_per_update"], 6),
         "overhead_s_per_update": _r(split["overhead_s_per_update"]),
         "update_program_s": _r(split["update_program_s"]),
         "update_program_over_pieces": _r(split["update_program_over_pieces"]),
