@@ -518,8 +518,8 @@ def phase_split(config, study_res, repeats, log):
     res["head_per_step_over_session"] = res["update_s_head_per_step"] / up_ref if legacy_t else None
     res["overhead_s_per_update"] = res["chunk_s_per_update"] - rollout_s - update_s
     # Training over the env with both taken from the same carry in this loop: the study phase's chunks run
-    # from a task's start, and the physics' cost moves with the policy (docs/BENCHMARKS.md, "train_over_env
-    # from one state").
+    # from a task's start, and the physics' cost moves with the policy (docs/BENCHMARKS.md, "The epoch
+    # permutation, training against the env from one state, and the study's floor").
     res["train_over_env_in_loop"] = rollout_s / (res["chunk_s_per_update"] + eval_s_per_update)
     # the overhead in two: joining rollout and learn in one program, and the scan over eval_every updates
     res["update_program_s"] = _median(whole_t)
@@ -902,7 +902,7 @@ def run(args, config, peer_config, log=print) -> dict:
         "rollout_over_cpu_backend": _r(split["env_policy_steps_per_s"] / split["cpu_backend_in_loop_policy_steps_per_s"])
         if split["cpu_backend_in_loop_policy_steps_per_s"] else None,
         "train_policy_steps_per_s_by_task": study["train_policy_steps_per_s_by_task"],
-        # the iteration's pieces to the microsecond, so that ratios of them hold for a tiny config's
+        # the iteration's pieces to the microsecond, so that ratios of them hold at a tiny config too
         "rollout_s": _r(split["rollout_s"], 6), "update_s": _r(split["update_s"], 6),
         # the update's pieces to the microsecond: a small batch's shuffle takes under 0.1 ms on a fast CPU
         "learn_batch_s": _r(split["learn_batch_s"], 6), "learn_shuffle_s": _r(split["learn_shuffle_s"], 6),
