@@ -128,6 +128,11 @@ class DoorEnv:
 
     # -- pieces -----------------------------------------------------------------------------------------
     @property
+    def native_step(self) -> bool:
+        """Whether the MuJoCo C backend steps through the native FFI call (False: the callback, or MJX)."""
+        return self._cpu is not None and self._cpu.native is not None
+
+    @property
     def observation_size(self) -> int:
         return OBS_DIM
 

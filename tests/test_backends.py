@@ -38,7 +38,7 @@ def test_the_native_step_gives_the_callbacks_numbers(cenv, callback_env):
     """The native FFI step and the callback step give the same numbers bit for bit, over an episode's end
     and its reset onto new worlds, with random actions beyond the action box, an env started from a NaN
     velocity and one from a huge one (MuJoCo resets both; each counts one nonfinite reset)."""
-    assert cenv._cpu.native is not None and callback_env[0]._cpu.native is None
+    assert cenv.native_step and not callback_env[0].native_step
     n = 8
     out = {}
     for name, env in (("native", cenv), ("callback", callback_env[0])):
@@ -71,11 +71,12 @@ def test_the_native_step_is_refused_with_its_reason_and_otherwise_falls_back(mon
         DoorEnv(EnvConfig(backend="mujoco"), native=True)
     with pytest.warns(UserWarning, match="stepping through the callback"):
         env = DoorEnv(EnvConfig(backend="mujoco"))
-    assert env._cpu.native is None and not any(tmp_path.iterdir())
+    assert not env.native_step and not any(tmp_path.iterdir())
 
 
 def test_auto_backend_is_mujoco_on_cpu():
     assert jax.default_backend() != "cpu" or EnvConfig().resolved_backend() == "mujoco"
+    assert not DoorEnv(EnvConfig(backend="mjx")).native_step  # MJX has no native step
     with pytest.raises(ValueError):
         EnvConfig(backend="warp")
     with pytest.raises(ValueError):

@@ -83,7 +83,7 @@ def main(argv=None):
         mjx_rate = b * args.steps / mjx_t
 
         lim = cpu_limits(cpu_env, b, args.steps, args.repeats, per_step_calls=b == args.train_batch,
-                         native_env=native_env if b == args.train_batch and native_env._cpu.native else None)
+                         native_env=native_env if b == args.train_batch and native_env.native_step else None)
         cb_rate, cb_compile, c_rate, c_calls_rate = lim["cpu_backend"], lim["cpu_backend_compile_s"], lim["raw"], \
             lim["raw_per_step_calls"]
         c_calls_default = lim["raw_per_step_calls_default_chunk"]
@@ -96,7 +96,7 @@ def main(argv=None):
 
     prof = profile_cpu_step(cpu_env, args.train_batch, args.steps, args.repeats)
     native_prof = (profile_native_step(native_env, args.train_batch, args.steps, args.repeats)
-                   if native_env._cpu.native else {})
+                   if native_env.native_step else {})
     r = results[args.train_batch]
     print(f"batch {args.train_batch}: raw MuJoCo C called once per policy step {r['c_calls']:8.0f} policy steps/s "
           f"({r['c_calls'] / r['c_calls_default']:.2f}x mujoco's default chunk size); CPU backend over raw "
@@ -336,7 +336,7 @@ def profile_native_step(env, batch: int, steps: int, repeats: int) -> dict[str, 
     """Milliseconds per policy step of ``batch`` envs through the native step: the whole step, the JAX side
     (the physics replaced by :func:`stand_in_physics`) and the difference, the native call with its
     physics (ValueError for an env on the callback path)."""
-    if env._cpu.native is None:
+    if not env.native_step:
         raise ValueError("profile_native_step times the native step; this env steps through the callback")
     states, actions = bench_inputs(env, batch, steps)
     total = _per_step_ms(env, states, actions, steps, repeats)
@@ -353,7 +353,7 @@ def profile_cpu_step(env, batch: int, steps: int, repeats: int) -> dict[str, flo
     import numpy as np
 
     phys = env._cpu
-    if phys.native is not None:
+    if env.native_step:
         raise ValueError("profile_cpu_step splits the callback step; build the env with native=False")
     nq, nv = env.mj_model.nq, env.mj_model.nv
     states, actions = bench_inputs(env, batch, steps)

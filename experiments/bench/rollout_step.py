@@ -140,7 +140,7 @@ def measure(batch: int, steps: int, repeats: int, threads: int) -> dict:
             "ms_per_step": ms,
             "worlds_written_per_call": {k: statistics.median(v) for k, v in written.items()},
             "world_sync_ms_per_step": {k: round(statistics.median(v) / steps * 1e3, 4) for k, v in synced.items()},
-            "native_step": all(e._cpu.native is not None for e in envs.values()),
+            "native_step": all(e.native_step for e in envs.values()),
             "auto_reset_over_env_step": round(ms["auto_reset"] / ms["env_step"], 3),
             "rollout_over_env_step": round(ms["rollout"] / ms["env_step"], 3),
             "jax_rollout_over_jax_env_step": round(ms["jax_rollout"] / ms["jax_env_step"], 3)}
