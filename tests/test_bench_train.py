@@ -141,6 +141,7 @@ def test_tiny_end_to_end(capsys):
     assert all(v > 0 for v in out["train_policy_steps_per_s_by_task"].values())
     assert out["seeds_vmapped"] == 3 and out["compiles_n_seeds"] == 1  # one more program, for the new shape
     assert out["update_cost_task5_over_task0"] is None  # plain PPO: no regularizer
+    assert out["update_step_no_lookahead_over_ppo"] is None and out["update_step_no_regularizer_over_ppo"] is None
     assert all(out[k] is None for k in bench_train.PEER_KEYS)  # --no-brax
     assert set(out["targets"]) == set(bench_train.TARGETS)
     assert out["targets"]["compiles_for_six_tasks"]["met"] is True
@@ -175,3 +176,22 @@ def test_the_output_rules_step_does_not_move_the_hypernetwork():
     theta_bytes = sum(x.size * 4 for x in jax.tree_util.tree_leaves(state.theta))
     assert 0 < t["total"] < 0.1 * theta_bytes  # ~1.5 MB (every slot's outputs, targets, the sums) of ~29 MB
     assert isinstance(hc, HNPPOConfig)
+
+
+@pytest.mark.slow
+def test_the_paper_rules_step_is_timed_with_and_without_its_lookahead_and_regularizer():
+    """phase_step times the paper rule's step beside the same step without the lookahead and without the
+    regularizer (each over PPO's step, in one alternation); PPO has no such parts (test_tiny_end_to_end)."""
+    import jax
+
+    from hnppo_jax.hnppo import hnppo_init, start_task
+
+    _, config, peer = bench_train.parse(["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper"])
+    hc = config.hnppo
+    state = hnppo_init(jax.random.PRNGKey(0), hc)
+    for task in range(6):  # five earlier tasks held, as phase_study leaves them
+        state = start_task(state, task, jax.random.PRNGKey(task + 1), hc)
+    study_res = {"states": {"agents_task5": jax.tree_util.tree_map(lambda x: x[None], state)}}
+    res = bench_train.phase_step(config, peer, study_res, repeats=1, log=lambda *a: None)
+    for k in ("update_step_over_ppo", "update_step_no_lookahead_over_ppo", "update_step_no_regularizer_over_ppo"):
+        assert isinstance(res[k], float) and math.isfinite(res[k]) and res[k] > 0, (k, res[k])

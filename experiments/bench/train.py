@@ -42,8 +42,11 @@ The config is the one ``python -m experiments.run_cl --preset P --method M`` tra
    (``update_step_min_bytes``), ``machine_copy_gbps`` (:func:`machine_copy_gbps`, in the same run), and
    ``update_step_over_floor`` = step time / (bytes / bandwidth); PPO's step on the same minibatch shape
    (``update_step_over_ppo``); for the output rule also the step that writes the head every time
-   (``update_step_ms_head_per_step``, the trainer's path before the session). The agent's step and PPO's
-   are timed alternately, so their ratio holds under a shared machine's load.
+   (``update_step_ms_head_per_step``, the trainer's path before the session); for the paper rule also the
+   same step without the lookahead (``update_step_no_lookahead_over_ppo``: the regularizer's gradient taken
+   at theta) and without the regularizer (``update_step_no_regularizer_over_ppo``: beta = 0), each over
+   PPO's step. The agent's step, PPO's and the variants are timed alternately, so their ratios hold under a
+   shared machine's load.
 4. **Peer** (skipped with ``--no-brax``): brax's ``brax.training.agents.ppo.train`` on
    ``door_mjx.brax_env.BraxDoorEnv(task=0)`` and our plain PPO (``--method ppo`` with the same overrides),
    both for the same ``--brax-steps`` (rounded up to whole chunks, at least four) on the same physics backend,
@@ -695,8 +698,15 @@ def phase_step(config, peer_config, study_res, repeats, log):
     # The agent's step and PPO's alternate, so their ratio is taken under one load; a step is cheap to time,
     # so it gets at least 9 repeats.
     step_repeats = max(repeats, 9)
-    step_s, ppo_s = _time_scanned_steps((agent.update, (working, batch)),
-                                        (ppo_agent.update, (ppo_agent.open(ppo_state), batch)), repeats=step_repeats)
+    calls = [(agent.update, (working, batch)), (ppo_agent.update, (ppo_agent.open(ppo_state), batch))]
+    # The paper rule's step without its lookahead (the regularizer's gradient at theta) and without its
+    # regularizer (beta = 0), in the same alternation: where the step's time over PPO's goes.
+    parts = hn_regularized and config.hnppo.update_rule == "paper" and config.hnppo.beta > 0
+    if parts:
+        for change in ({"lookahead": False}, {"beta": 0.0}):
+            variant = train.make_agent(dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, **change)))
+            calls.append((variant.update, (variant.open(state), batch)))
+    step_s, ppo_s, *part_s = _time_scanned_steps(*calls, repeats=step_repeats)
     traffic = step_traffic_bytes(agent.update, working, batch)
     gbps = machine_copy_gbps()
     floor_s = traffic["passes"] / (gbps * 1e9)
@@ -710,13 +720,18 @@ def phase_step(config, peer_config, study_res, repeats, log):
                                                                          (state, batch)), repeats=step_repeats)[0]
     res["ppo_update_step_ms"] = 1e3 * ppo_s
     res["update_step_over_ppo"] = res["update_step_ms"] / res["ppo_update_step_ms"]
+    res["update_step_no_lookahead_over_ppo"] = part_s[0] / ppo_s if parts else None
+    res["update_step_no_regularizer_over_ppo"] = part_s[1] / ppo_s if parts else None
     log(f"  minibatch step {res['update_step_ms']:.2f} ms; its passes move {traffic['passes'] / 1e6:.2f} MB "
         f"(inputs read and outputs written once: {traffic['total'] / 1e6:.2f} MB); copy bandwidth {gbps:.1f} GB/s; "
         f"floor {res['update_step_floor_ms']:.3f} ms: {res['update_step_over_floor']:.2f}x the floor "
         f"({res['update_step_over_fused_floor']:.1f}x the fused floor); PPO's step "
         f"{res['ppo_update_step_ms']:.2f} ms ({res['update_step_over_ppo']:.2f}x)"
         + ("" if res["update_step_ms_head_per_step"] is None else
-           f"; writing the head at every step {res['update_step_ms_head_per_step']:.2f} ms"))
+           f"; writing the head at every step {res['update_step_ms_head_per_step']:.2f} ms")
+        + ("" if not parts else
+           f"; without the lookahead {res['update_step_no_lookahead_over_ppo']:.2f}x PPO's, without the "
+           f"regularizer {res['update_step_no_regularizer_over_ppo']:.2f}x"))
     return res
 
 
