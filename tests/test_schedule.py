@@ -382,6 +382,10 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-gated-heads-pushreset-eighth-0-5-3s": (
                       "--task-start", "embedding-gated", "--transfer-threshold", "0.9", "--own-log-std",
                       "--task-heads", "--protocol", "adaptive-embedding-push-reset"),
+                  "paper-full-0-5-3s": ("--protocol", "adaptive-embedding", "--update-rule", "paper",
+                                        "--hnet-init", "bias", "--task-start", "previous-embedding", "--head-lr",
+                                        "1.5e-5", "--head-bias-lr", "1e-3", "--hidden-lr", "1e-7", "--embedding-lr",
+                                        "1e-4"),
                   "paper-full-0-1-3s": ("--protocol", "adaptive-embedding", "--update-rule", "paper", "--hnet-init",
                                         "bias", "--task-start", "previous-embedding", "--head-lr", "1.5e-5",
                                         "--head-bias-lr", "1e-3", "--hidden-lr", "1e-7", "--embedding-lr", "1e-4"),
@@ -441,7 +445,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "compact-fc-base-gated-heads-pushreset-eighth-0-5-3s",
                                              "compact-base"),
                                             ("ppo-stored", "ppo-stored-eighth-0-5-3s", "cpu"),
-                                            ("hnppo-fc", "paper-full-0-1-3s", "cpu")])
+                                            ("hnppo-fc", "paper-full-0-1-3s", "cpu"),
+                                            ("hnppo-fc", "paper-full-0-5-3s", "cpu")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
