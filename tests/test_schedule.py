@@ -332,6 +332,10 @@ def test_restart_check_window_best_reads_every_chunk_of_the_window():
         TaskProtocol(restart_every=3, restart_check="best")
 
 
+# Issue 30 target 1's configuration: the full hypernetwork under the paper rule (its pilot and its study).
+PAPER_FULL_FLAGS = ("--protocol", "adaptive-embedding", "--update-rule", "paper", "--hnet-init", "bias", "--task-start",
+                    "previous-embedding", "--head-lr", "1.5e-5", "--head-bias-lr", "1e-3", "--hidden-lr", "1e-7",
+                    "--embedding-lr", "1e-4")
 # The flags a replayed study ran with beside its preset (H10: compact-base at a softer penalty; H11: the
 # task's own log std; H15: a stored mean layer per task).
 REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
@@ -382,13 +386,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                   "compact-fc-base-gated-heads-pushreset-eighth-0-5-3s": (
                       "--task-start", "embedding-gated", "--transfer-threshold", "0.9", "--own-log-std",
                       "--task-heads", "--protocol", "adaptive-embedding-push-reset"),
-                  "paper-full-0-5-3s": ("--protocol", "adaptive-embedding", "--update-rule", "paper",
-                                        "--hnet-init", "bias", "--task-start", "previous-embedding", "--head-lr",
-                                        "1.5e-5", "--head-bias-lr", "1e-3", "--hidden-lr", "1e-7", "--embedding-lr",
-                                        "1e-4"),
-                  "paper-full-0-1-3s": ("--protocol", "adaptive-embedding", "--update-rule", "paper", "--hnet-init",
-                                        "bias", "--task-start", "previous-embedding", "--head-lr", "1.5e-5",
-                                        "--head-bias-lr", "1e-3", "--hidden-lr", "1e-7", "--embedding-lr", "1e-4"),
+                  "paper-full-0-5-3s": PAPER_FULL_FLAGS,
+                  "paper-full-0-1-3s": PAPER_FULL_FLAGS,
                   "compact-fc-base-gated-heads-sixth-0-5-3s": ("--task-start", "embedding-gated",
                                                                "--transfer-threshold", "0.9", "--restart-source",
                                                                "previous", "--own-log-std", "--task-heads"),
