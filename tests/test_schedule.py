@@ -388,6 +388,9 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                       "--task-heads", "--protocol", "adaptive-embedding-push-reset"),
                   "paper-full-0-5-3s": PAPER_FULL_FLAGS,
                   "paper-full-0-1-3s": PAPER_FULL_FLAGS,
+                  "paper-full-h20-0-5-3s": PAPER_FULL_FLAGS + ("--restart-source", "previous", "--restart-start",
+                                                              "previous-output-reset", "--pull-restart-start",
+                                                              "drawn"),
                   "compact-fc-base-gated-heads-sixth-0-5-3s": ("--task-start", "embedding-gated",
                                                                "--transfer-threshold", "0.9", "--restart-source",
                                                                "previous", "--own-log-std", "--task-heads"),
@@ -445,7 +448,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                              "compact-base"),
                                             ("ppo-stored", "ppo-stored-eighth-0-5-3s", "cpu"),
                                             ("hnppo-fc", "paper-full-0-1-3s", "cpu"),
-                                            ("hnppo-fc", "paper-full-0-5-3s", "cpu")])
+                                            ("hnppo-fc", "paper-full-0-5-3s", "cpu"),
+                                            ("hnppo-fc", "paper-full-h20-0-5-3s", "cpu")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
