@@ -16,6 +16,7 @@ FIFTH_SEEDS = (1300, 1400, 1500)
 SIXTH_SEEDS = (1600, 1700, 1800)
 SEVENTH_SEEDS = (1900, 2000, 2100)
 EIGHTH_SEEDS = (2200, 2300, 2400)
+NINTH_SEEDS = (2500, 2600, 2700)
 
 # Every set by the name seed_group gives a run whose seeds all come from it, in the order they were added.
 SEED_SETS = MappingProxyType({
@@ -28,6 +29,7 @@ SEED_SETS = MappingProxyType({
     "sixth held-out": SIXTH_SEEDS,
     "seventh held-out": SEVENTH_SEEDS,
     "eighth held-out": EIGHTH_SEEDS,
+    "ninth held-out": NINTH_SEEDS,
 })
 
 
