@@ -675,6 +675,14 @@ def _time_scanned_steps(*calls, repeats, steps=16):
     return [_median(t) for t in times]
 
 
+def paper_step_variants(config) -> dict:
+    """The paper rule's step without its lookahead (the regularizer's gradient at theta) and without its
+    regularizer (beta = 0), as configs: the parts the step phase times beside the step (and
+    ``experiments.probes.step_kernels`` counts)."""
+    change = lambda **kw: dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, **kw))  # noqa: E731
+    return {"no_lookahead": change(lookahead=False), "no_regularizer": change(beta=0.0)}
+
+
 def phase_step(config, peer_config, study_res, repeats, log):
     """One minibatch step of the agent (issue 13), at task 5 for HN-PPO (five earlier tasks held): its time,
     the bytes it must move (:func:`step_traffic_bytes`), the machine's copy bandwidth measured here, and
@@ -703,8 +711,8 @@ def phase_step(config, peer_config, study_res, repeats, log):
     # regularizer (beta = 0), in the same alternation: where the step's time over PPO's goes.
     parts = hn_regularized and config.hnppo.update_rule == "paper" and config.hnppo.beta > 0
     if parts:
-        for change in ({"lookahead": False}, {"beta": 0.0}):
-            variant = train.make_agent(dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, **change)))
+        for variant_config in paper_step_variants(config).values():
+            variant = train.make_agent(variant_config)
             calls.append((variant.update, (variant.open(state), batch)))
     step_s, ppo_s, *part_s = _time_scanned_steps(*calls, repeats=step_repeats)
     traffic = step_traffic_bytes(agent.update, working, batch)

@@ -15,7 +15,6 @@ that target 3's timing cannot show on its own. Flags are the benchmark's (``expe
 from __future__ import annotations
 
 import collections
-import dataclasses
 import json
 import re
 import sys
@@ -53,14 +52,12 @@ def count_steps(config, peer_config, task: int = 5) -> dict:
     """``{step name: Counter of instruction kinds}`` for the paper step, its two variants and PPO's."""
     import jax
 
-    from experiments.bench.train import _synthetic_minibatch
+    from experiments.bench.train import _synthetic_minibatch, paper_step_variants
     from hnppo_jax import train
 
     batch = _synthetic_minibatch(config, jax.random.PRNGKey(0))
     state = _hn_state(config, task)
-    steps = {"paper": config,
-             "no_lookahead": dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, lookahead=False)),
-             "no_regularizer": dataclasses.replace(config, hnppo=dataclasses.replace(config.hnppo, beta=0.0))}
+    steps = {"paper": config, **paper_step_variants(config)}
     out = {}
     for name, c in steps.items():
         agent = train.make_agent(c)
