@@ -184,13 +184,8 @@ def test_the_paper_rules_step_is_timed_with_and_without_its_lookahead_and_regula
     regularizer (each over PPO's step, in one alternation); PPO has no such parts (test_tiny_end_to_end)."""
     import jax
 
-    from hnppo_jax.hnppo import hnppo_init, start_task
-
     _, config, peer = bench_train.parse(["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper"])
-    hc = config.hnppo
-    state = hnppo_init(jax.random.PRNGKey(0), hc)
-    for task in range(6):  # five earlier tasks held, as phase_study leaves them
-        state = start_task(state, task, jax.random.PRNGKey(task + 1), hc)
+    state = bench_train.held_state(config, 5)  # five earlier tasks held, as phase_study leaves them
     study_res = {"states": {"agents_task5": jax.tree_util.tree_map(lambda x: x[None], state)}}
     res = bench_train.phase_step(config, peer, study_res, repeats=1, log=lambda *a: None)
     for k in ("update_step_over_ppo", "update_step_no_lookahead_over_ppo", "update_step_no_regularizer_over_ppo"):

@@ -35,12 +35,17 @@ def test_instruction_kinds_rejects_text_without_an_entry():
     (["--method", "ppo", "--preset", "smoke"], "paper"),
     (["--method", "hnppo", "--preset", "smoke", "--update-rule", "output"], "paper"),
     (["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper", "--task", "6"], r"\[0, 5\]"),
-    (["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper", "--task", "x"], "int"),
-    (["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper", "--task"], "position"),
+    (["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper", "--task", "x"], "invalid int"),
+    (["--method", "hnppo", "--preset", "smoke", "--update-rule", "paper", "--task"], "expected one argument"),
 ])
-def test_bad_input_is_refused_before_anything_compiles(argv, message):
-    with pytest.raises(SystemExit, match=message):
+def test_bad_input_is_refused_before_anything_compiles(argv, message, capsys):
+    import re
+
+    with pytest.raises(SystemExit) as exc:
         step_kernels.main(argv)
+    assert exc.value.code == 2  # argparse's usage error, not a traceback
+    err = capsys.readouterr().err
+    assert "step_kernels" in err and re.search(message, err), err
 
 
 @pytest.mark.slow

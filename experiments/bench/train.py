@@ -188,10 +188,11 @@ def brax_batch_shape(num_envs: int, rollout_steps: int, minibatches: int) -> dic
     raise ValueError("unreachable: unroll_length 1 always fits")  # TrainConfig: minibatches divides the batch
 
 
-def parse(argv=None):
+def parse(argv=None, parser=None):
     """Arguments and both configs (the benchmarked method's and the PPO peer's); every problem is a
-    parser.error, before anything is compiled."""
-    parser = build_parser()
+    parser.error, before anything is compiled. ``parser``: :func:`build_parser`'s, or one a probe extended
+    with flags of its own."""
+    parser = build_parser() if parser is None else parser
     args = parser.parse_args(argv)
     if args.preset not in PRESETS:
         parser.error(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
@@ -627,6 +628,20 @@ def step_traffic_bytes(fn, *args) -> dict:
     read = sum(nbytes(v) for v in jaxpr.invars if id(v) in used)
     write = sum(nbytes(v) for v in jaxpr.outvars if is_var(v) and id(v) not in invar_ids)
     return {"read": read, "write": write, "total": read + write, "passes": passes}
+
+
+def held_state(config, task: int):
+    """HN-PPO's state at task position ``task`` with every earlier task started and held (their slots in
+    the regularizer), as a study leaves it: what a step at that task costs does not depend on training."""
+    import jax
+
+    from hnppo_jax import hnppo
+
+    hc = config.hnppo
+    state = hnppo.hnppo_init(jax.random.PRNGKey(0), hc)
+    for t in range(task + 1):
+        state = hnppo.start_task(state, t, jax.random.PRNGKey(t + 1), hc)
+    return state
 
 
 def _synthetic_minibatch(config, key):

@@ -17,7 +17,6 @@ from __future__ import annotations
 import collections
 import json
 import re
-import sys
 
 KINDS = ("fusion", "dot", "copy", "custom-call")
 
@@ -36,27 +35,16 @@ def instruction_kinds(hlo_text: str) -> collections.Counter:
     return kinds
 
 
-def _hn_state(config, task: int):
-    import jax
-
-    from hnppo_jax import hnppo
-
-    hc = config.hnppo
-    state = hnppo.hnppo_init(jax.random.PRNGKey(0), hc)
-    for t in range(task + 1):
-        state = hnppo.start_task(state, t, jax.random.PRNGKey(t + 1), hc)
-    return state
-
 
 def count_steps(config, peer_config, task: int = 5) -> dict:
     """``{step name: Counter of instruction kinds}`` for the paper step, its two variants and PPO's."""
     import jax
 
-    from experiments.bench.train import _synthetic_minibatch, paper_step_variants
+    from experiments.bench.train import _synthetic_minibatch, held_state, paper_step_variants
     from hnppo_jax import train
 
     batch = _synthetic_minibatch(config, jax.random.PRNGKey(0))
-    state = _hn_state(config, task)
+    state = held_state(config, task)
     steps = {"paper": config, **paper_step_variants(config)}
     out = {}
     for name, c in steps.items():
@@ -72,23 +60,17 @@ def count_steps(config, peer_config, task: int = 5) -> dict:
 def main(argv=None) -> dict:
     from experiments.bench import train as bench
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    task = 5
-    if "--task" in argv:
-        i = argv.index("--task")
-        if i + 1 >= len(argv):
-            raise SystemExit("--task needs a task position (0-5)")
-        try:
-            task = int(argv[i + 1])
-        except ValueError:
-            raise SystemExit(f"--task must be an int, got {argv[i + 1]!r}") from None
-        del argv[i:i + 2]
-    args, config, peer_config = bench.parse(argv)
+    parser = bench.build_parser()
+    parser.prog = "python -m experiments.probes.step_kernels"
+    parser.add_argument("--task", type=int, default=5,
+                        help="the task position whose step is counted, every earlier one held (default 5)")
+    args, config, peer_config = bench.parse(argv, parser)
     if not config.is_hn or config.hnppo.update_rule != "paper" or config.hnppo.beta <= 0:
-        raise SystemExit("step_kernels counts the paper rule's step with its regularizer: pick an HN method "
-                         "whose update rule is paper (e.g. --preset compact-base) and beta > 0")
+        parser.error("step_kernels counts the paper rule's step with its regularizer: pick an HN method "
+                     "whose update rule is paper (e.g. --preset compact-base) and beta > 0")
+    task = args.task
     if not 0 <= task < config.hnppo.max_tasks:
-        raise SystemExit(f"--task must be in [0, {config.hnppo.max_tasks - 1}], got {task}")
+        parser.error(f"--task must be in [0, {config.hnppo.max_tasks - 1}], got {task}")
     counts = count_steps(config, peer_config, task)
     print(f"{'step':16s} {'instructions':>12s} " + " ".join(f"{k:>11s}" for k in KINDS))
     for name, c in counts.items():
