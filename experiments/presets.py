@@ -29,6 +29,10 @@ class Preset:
     hnppo_beta: float | None = None
     hnppo_critic_lr: float | None = None  # hnppo-fc's fresh critic
     hnppo_head_lr: float | None = None  # the hypernetwork's output layer (None: hnppo_lr)
+    # the paper rule's per-group Adam rates (hnppo.HNPPOConfig; None: head_lr, lr, lr)
+    hnppo_head_bias_lr: float | None = None
+    hnppo_hidden_lr: float | None = None
+    hnppo_embedding_lr: float | None = None
     hnppo_hnet_init: str | None = None
     hnppo_update_rule: str | None = None
     hnppo_task_start: str | None = None
@@ -110,10 +114,25 @@ COMPACT_HEADS = dataclasses.replace(
     doc="the compact-base preset with a stored mean layer and log std per task, a task begun at the previous "
         "task's whole network (30,032 numbers for hnppo-fc, ratio 0.90); use with --method hnppo-fc.")
 
+# paper-full: the cpu preset's budget, batch and critic with HN-PPO as the paper means it on the full-size
+# hypernetwork: the paper's regularized lookahead rule training every layer and the embeddings, the bias init
+# (head kernel 0, head bias PPO's initial actor), a task begun at the previous task's embedding, per-group Adam
+# rates (head bias 1e-3, head kernel 1.5e-5, hidden layers 1e-7, embeddings 1e-4), and the
+# adaptive-embedding-output-reset protocol: the configuration of H20 (issue 30's target 1). Why, and its
+# held-out row: docs/DECISIONS.md, "The paper-full preset".
+PAPER_FULL = dataclasses.replace(
+    CPU, name="paper-full", hnppo_update_rule="paper", hnppo_task_start="previous-embedding",
+    hnppo_head_lr=1.5e-5, hnppo_head_bias_lr=1e-3, hnppo_hidden_lr=1e-7, hnppo_embedding_lr=1e-4,
+    protocol="adaptive-embedding-output-reset",
+    doc="HN-PPO as the paper means it, full size: the paper's regularized lookahead rule on every hypernetwork "
+        "layer and the embeddings, bias init, previous-embedding start, per-group rates (head bias 1e-3, head "
+        "kernel 1.5e-5, hidden 1e-7, embeddings 1e-4), adaptive-embedding-output-reset protocol; use with "
+        "--method hnppo-fc.")
+
 # smoke: tiny, for tests and a first check that everything runs (the compile dominates).
 SMOKE = Preset("smoke", num_envs=4, rollout_steps=16, updates_per_task=(2,) * 6, epochs=1, minibatches=2,
                eval_every=1, eval_worlds=2, episode_length=16)
 
-PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, COMPACT_BASE, COMPACT_HEADS, SMOKE)}
+PRESETS = {p.name: p for p in (PAPER, CPU, COMPACT, COMPACT_ADAPTIVE, COMPACT_BASE, COMPACT_HEADS, PAPER_FULL, SMOKE)}
 
 CPU_COST = CPU.doc

@@ -322,11 +322,19 @@ def wall_time_line(runs: list[dict]) -> list[str]:
 
 
 def run_protocol(r: dict) -> str:
-    """The task protocol a run ran (its config's, or for a record from before the protocol was one object,
-    the one :func:`hnppo_jax.protocol.from_legacy` names)."""
+    """The task protocol a run ran (its config's, named by today's registry where it was recorded as
+    ``custom``; for a record from before the protocol was one object, the one
+    :func:`hnppo_jax.protocol.from_legacy` names)."""
     cfg = r.get("config") or {}
     if isinstance(cfg.get("protocol"), dict):
-        return cfg["protocol"].get("name", "custom")
+        if cfg["protocol"].get("name", "custom") != "custom" or "method" not in cfg:
+            return cfg["protocol"].get("name", "custom")
+        from hnppo_jax.protocol import protocol_from_dict
+
+        try:  # a custom one that a later entry names exactly (protocol_from_dict)
+            return protocol_from_dict(cfg["protocol"], cfg["method"]).name
+        except (TypeError, ValueError):  # not a protocol this version can build
+            return "custom"
     if not cfg:
         return "?"
     from hnppo_jax.protocol import from_legacy

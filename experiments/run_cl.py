@@ -292,6 +292,8 @@ def preset_hnppo_config(preset) -> "HNPPOConfig":
     values = {"adam_flavor": preset.hnppo_adam_flavor, "lr": preset.hnppo_lr,
               "max_grad_norm": preset.hnppo_max_grad_norm, "beta": preset.hnppo_beta,
               "critic_lr": preset.hnppo_critic_lr, "head_lr": preset.hnppo_head_lr,
+              "head_bias_lr": preset.hnppo_head_bias_lr, "hidden_lr": preset.hnppo_hidden_lr,
+              "embedding_lr": preset.hnppo_embedding_lr,
               "hnet_init": preset.hnppo_hnet_init, "update_rule": preset.hnppo_update_rule,
               "task_start": preset.hnppo_task_start, "loss": preset.hnppo_loss,
               "chunk_size": preset.hnppo_chunk_size, "hypernet_hidden": preset.hnppo_hypernet_hidden,
@@ -375,8 +377,9 @@ def build_config(args, parser):
             adam_eps=pick(args.adam_eps, hn_default.adam_eps),
             adam_flavor=pick(args.adam_flavor, hn_default.adam_flavor),
             critic_lr=pick(args.critic_lr, hn_default.critic_lr),
-            head_lr=pick(args.head_lr, None if args.update_rule == "output" else hn_default.head_lr),
-            head_bias_lr=args.head_bias_lr, hidden_lr=args.hidden_lr, embedding_lr=args.embedding_lr,
+            # the paper rule's rates do not apply to the output rule: a preset's give way to --update-rule output
+            **{name: pick(getattr(args, name), None if args.update_rule == "output" else getattr(hn_default, name))
+               for name in ("head_lr", "head_bias_lr", "hidden_lr", "embedding_lr")},
             hnet_init=pick(args.hnet_init, hn_default.hnet_init),
             update_rule=pick(args.update_rule, hn_default.update_rule),
             task_start=pick(args.task_start, hn_default.task_start),

@@ -275,8 +275,15 @@ ADAPTIVE_EMBEDDING_BY_DOOR = dataclasses.replace(ADAPTIVE_EMBEDDING, name="adapt
 ADAPTIVE_EMBEDDING_PUSH_RESET = dataclasses.replace(
     ADAPTIVE_EMBEDDING, name="adaptive-embedding-push-reset", restart_source="previous",
     restart_start="previous-embedding-head-reset", pull_restart_start="drawn")
+# adaptive-embedding-output-reset (H20): a full-size hypernetwork under the paper rule restarts at a push door
+# from the previous network with its output layer reset (the head solve writes PPO's init into the task's
+# generated output layer), and at a pull door from a drawn embedding: a push door needs what would pull
+# removed, a lever pull a new direction (docs/DECISIONS.md, "H20").
+ADAPTIVE_EMBEDDING_OUTPUT_RESET = dataclasses.replace(
+    ADAPTIVE_EMBEDDING, name="adaptive-embedding-output-reset", restart_source="previous",
+    restart_start="previous-output-reset", pull_restart_start="drawn")
 PROTOCOLS = {p.name: p for p in (PAPER, ADAPTIVE, ADAPTIVE_EMBEDDING, ADAPTIVE_BY_DOOR, ADAPTIVE_EMBEDDING_BY_DOOR,
-                                 ADAPTIVE_EMBEDDING_PUSH_RESET)}
+                                 ADAPTIVE_EMBEDDING_PUSH_RESET, ADAPTIVE_EMBEDDING_OUTPUT_RESET)}
 
 
 def named(name: str) -> TaskProtocol:
@@ -317,10 +324,16 @@ def from_legacy(config: dict) -> dict:
     return config
 
 
-def protocol_from_dict(d: dict) -> TaskProtocol:
+def protocol_from_dict(d: dict, method: str | None = None) -> TaskProtocol:
+    """The TaskProtocol of its asdict form. With ``method``, one recorded as ``custom`` (it matched no
+    entry when it ran) is named by today's registry: an entry added later for exactly what it ran names it,
+    and an entry's meaning never changes, so a recorded name stays right."""
     d = dict(d)
     if isinstance(d.get("budget_scale"), list):
         d["budget_scale"] = tuple(d["budget_scale"])
-    return TaskProtocol(**d)
+    protocol = TaskProtocol(**d)
+    if method is not None and protocol.name == "custom":
+        protocol = dataclasses.replace(protocol, name=identify(protocol, method))
+    return protocol
 
 

@@ -96,7 +96,7 @@ def config_from_study(study: dict):
 
     return TrainConfig(method=cfg["method"], env=rebuild(EnvConfig, cfg["env"]),
                        hnppo=rebuild(HNPPOConfig, cfg["hnppo"]), ppo=rebuild(PPOAgentConfig, cfg["ppo"]),
-                       protocol=protocol_from_dict(cfg["protocol"]),
+                       protocol=protocol_from_dict(cfg["protocol"], cfg["method"]),
                        **{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()
                           if k not in ("method", "env", "hnppo", "ppo", "protocol")})
 

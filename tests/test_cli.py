@@ -339,6 +339,34 @@ def test_the_compact_heads_preset_is_the_h17_runs_flags():
     assert ppo.method == "ppo" and ppo.ppo == _config("--method", "ppo", "--preset", "compact-base").ppo
 
 
+H20_FLAGS = ("--protocol", "adaptive-embedding", "--update-rule", "paper", "--hnet-init", "bias", "--task-start",
+             "previous-embedding", "--head-lr", "1.5e-5", "--head-bias-lr", "1e-3", "--hidden-lr", "1e-7",
+             "--embedding-lr", "1e-4", "--restart-source", "previous", "--restart-start", "previous-output-reset",
+             "--pull-restart-start", "drawn")
+
+
+def test_the_paper_full_preset_is_the_h20_runs_flags():
+    """--preset paper-full with hnppo-fc is the configuration docs/runs/paper-full-h20-0-5-3s ran with flags
+    on the cpu preset (its study.json records the protocol as custom, which today's registry names). The
+    baselines take none of its HN fields; --update-rule output drops its paper-rule rates (and needs a task
+    start other than the embedding's, which the output rule never trains)."""
+    preset = _config("--method", "hnppo-fc", "--preset", "paper-full")
+    flags = _config("--method", "hnppo-fc", *H20_FLAGS)
+    assert preset == flags and preset.protocol.name == "adaptive-embedding-output-reset"
+    hn = preset.hnppo
+    assert (hn.update_rule, hn.hnet_init, hn.task_start) == ("paper", "bias", "previous-embedding")
+    assert (hn.head_lr, hn.head_bias_lr, hn.hidden_lr, hn.embedding_lr) == (1.5e-5, 1e-3, 1e-7, 1e-4)
+    mine, recorded = _as_recorded(preset, "paper-full-h20-0-5-3s", "cpu")
+    assert mine == recorded and recorded["protocol"]["name"] == "adaptive-embedding-output-reset"
+    ppo = _config("--method", "ppo", "--preset", "paper-full")
+    assert ppo.ppo == _config("--method", "ppo").ppo
+    output = _config("--method", "hnppo-fc", "--preset", "paper-full", "--update-rule", "output", "--task-start",
+                     "previous").hnppo
+    assert output.update_rule == "output" and (output.head_bias_lr, output.hidden_lr, output.embedding_lr) == (None,) * 3
+    # a rate given on the command line still wins over the preset's
+    assert _config("--method", "hnppo-fc", "--preset", "paper-full", "--hidden-lr", "1e-6").hnppo.hidden_lr == 1e-6
+
+
 def test_named_presets_are_frozen():
     """A preset's meaning never changes under its name (a changed one gets a new name, as protocols do): the
     entries as defined, its HN-PPO fields left at None where the paper's defaults apply."""
@@ -351,7 +379,8 @@ def test_named_presets_are_frozen():
         d.pop("doc")
         return {k: v for k, v in d.items() if v is not None}
 
-    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "compact-base", "compact-heads", "smoke"}
+    assert set(PRESETS) == {"paper", "cpu", "compact", "compact-adaptive", "compact-base", "compact-heads",
+                            "paper-full", "smoke"}
     assert fields("paper") == {"name": "paper", "num_envs": 8, "rollout_steps": 4096,
                                "updates_per_task": (366, 366, 366, 366, 732, 732), "epochs": 10,
                                "minibatches": 256, "eval_every": 6, "eval_worlds": 100, "episode_length": 128,
@@ -375,6 +404,10 @@ def test_named_presets_are_frozen():
                                       "hnppo_base_vector": True}
     assert fields("compact-heads") == {**fields("compact-base"), "name": "compact-heads", "hnppo_own_log_std": True,
                                        "hnppo_task_heads": True}
+    assert fields("paper-full") == {**fields("cpu"), "name": "paper-full", "hnppo_update_rule": "paper",
+                                    "hnppo_task_start": "previous-embedding", "hnppo_head_lr": 1.5e-5,
+                                    "hnppo_head_bias_lr": 1e-3, "hnppo_hidden_lr": 1e-7, "hnppo_embedding_lr": 1e-4,
+                                    "protocol": "adaptive-embedding-output-reset"}
     assert fields("smoke") == {"name": "smoke", "num_envs": 4, "rollout_steps": 16, "updates_per_task": (2,) * 6,
                                "epochs": 1, "minibatches": 2, "eval_every": 1, "eval_worlds": 2, "episode_length": 16,
                                "protocol": "paper"}

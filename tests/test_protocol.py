@@ -42,8 +42,12 @@ def test_named_protocols_are_frozen():
     assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING_PUSH_RESET) == {
         **dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING), "name": "adaptive-embedding-push-reset",
         "restart_source": "previous", "restart_start": "previous-embedding-head-reset", "pull_restart_start": "drawn"}
+    assert dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING_OUTPUT_RESET) == {
+        **dataclasses.asdict(protocol_lib.ADAPTIVE_EMBEDDING), "name": "adaptive-embedding-output-reset",
+        "restart_source": "previous", "restart_start": "previous-output-reset", "pull_restart_start": "drawn"}
     assert set(protocol_lib.PROTOCOLS) == {"paper", "adaptive", "adaptive-embedding", "adaptive-by-door",
-                                           "adaptive-embedding-by-door", "adaptive-embedding-push-reset"}
+                                           "adaptive-embedding-by-door", "adaptive-embedding-push-reset",
+                                           "adaptive-embedding-output-reset"}
     # the cpu preset's budgets, and the smoke preset's, rounded to whole chunks
     assert ADAPTIVE.budgets((144,) * 6, 12) == (144, 144, 240, 192, 168, 168)
     assert ADAPTIVE.budgets((2,) * 6, 1) == (2, 2, 3, 3, 2, 2)
@@ -349,6 +353,10 @@ def test_report_tables_by_protocol_and_the_stored_network_row(tmp_path):
     assert "= +0.000 |" in row and "(119x)" in row  # the same numbers, 119 times the memory
     assert "![Learning curves" in text and "](../C.png)" in text and "](../C_R.png)" in text
     assert report.run_protocol(json.loads((RUNS / "hnppo-alternate-0-5-3s" / "results.json").read_text())) == "custom"
+    # recorded as custom before an entry named exactly what it ran: read under that entry's name
+    h20 = json.loads((RUNS / "paper-full-h20-0-5-3s" / "results.json").read_text())
+    assert h20["config"]["protocol"]["name"] == "custom"
+    assert report.run_protocol(h20) == "adaptive-embedding-output-reset"
 
 
 def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():

@@ -467,7 +467,9 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     named_protocol = "adaptive" if preset == "cpu" else "adaptive-embedding"
     if "--protocol" in flags:
         named_protocol = flags[flags.index("--protocol") + 1]
-    assert config.protocol.name == ("custom" if "--restart-source" in flags else named_protocol)
+    if "--restart-source" in flags:  # H20's three restart flags are today's adaptive-embedding-output-reset
+        named_protocol = "adaptive-embedding-output-reset" if "paper-full-h20" in folder else "custom"
+    assert config.protocol.name == named_protocol
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
