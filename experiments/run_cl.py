@@ -121,9 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "adaptive-embedding-by-door (the same with the restart start chosen by the kind of door: a "
                         "pull door keeps an earlier network whole, a push door resets it; docs/DECISIONS.md, H18); "
                         "adaptive-embedding-push-reset (a chunked network with --task-heads: a push door restarts "
-                        "at the previous embedding with a fresh head, a pull door at a drawn one; H19). "
-                        "Default: "
-                        "the preset's (cpu: adaptive; paper, smoke: paper), or with --resume the one the study ran")
+                        "at the previous embedding with a fresh head, a pull door at a drawn one; H19); "
+                        "adaptive-embedding-output-reset (a full-size hypernetwork under the paper rule: a push "
+                        "door restarts at the previous network with its output layer reset, a pull door at a "
+                        "drawn embedding; H20). Default: the preset's (cpu: adaptive; paper-full: "
+                        "adaptive-embedding-output-reset; paper, smoke: paper), or with --resume the one the "
+                        "study ran")
     p.add_argument("--out", required=True, type=Path, help="the study's folder (study.json, checkpoints, results)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
     p.add_argument("--branch-from", type=Path, default=None,
