@@ -449,7 +449,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("ppo-stored", "ppo-stored-eighth-0-5-3s", "cpu"),
                                             ("hnppo-fc", "paper-full-0-1-3s", "cpu"),
                                             ("hnppo-fc", "paper-full-0-5-3s", "cpu"),
-                                            ("hnppo-fc", "paper-full-h20-0-5-3s", "cpu")])
+                                            ("hnppo-fc", "paper-full-h20-0-5-3s", "cpu"),
+                                            ("hnppo-fc", "paper-full-h20-ninth-0-5-3s", "paper-full")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
@@ -463,8 +464,10 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     recorded = json.loads((run / "results.json").read_text())
     flags = REPLAYED_FLAGS.get(folder, ())
     config = _config("--method", method, "--preset", preset, *flags)
+    from experiments.presets import PRESETS
+
     # A protocol field set on the command line makes the protocol the report's "custom" one.
-    named_protocol = "adaptive" if preset == "cpu" else "adaptive-embedding"
+    named_protocol = PRESETS[preset].protocol
     if "--protocol" in flags:
         named_protocol = flags[flags.index("--protocol") + 1]
     if "--restart-source" in flags:  # H20's three restart flags are today's adaptive-embedding-output-reset
