@@ -35,7 +35,6 @@ def instruction_kinds(hlo_text: str) -> collections.Counter:
     return kinds
 
 
-
 def count_steps(config, peer_config, task: int = 5) -> dict:
     """``{step name: Counter of instruction kinds}`` for the paper step, its two variants and PPO's."""
     import jax
