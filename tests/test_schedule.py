@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import run_cl
+from experiments.presets import PRESETS
 from hnppo_jax import study as study_lib
 
 from smoke_studies import SMOKE, _config, _run, _load, _numbers
@@ -388,9 +389,6 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                       "--task-heads", "--protocol", "adaptive-embedding-push-reset"),
                   "paper-full-0-5-3s": PAPER_FULL_FLAGS,
                   "paper-full-0-1-3s": PAPER_FULL_FLAGS,
-                  "paper-full-h20-0-5-3s": PAPER_FULL_FLAGS + ("--restart-source", "previous", "--restart-start",
-                                                              "previous-output-reset", "--pull-restart-start",
-                                                              "drawn"),
                   "compact-fc-base-gated-heads-sixth-0-5-3s": ("--task-start", "embedding-gated",
                                                                "--transfer-threshold", "0.9", "--restart-source",
                                                                "previous", "--own-log-std", "--task-heads"),
@@ -449,7 +447,9 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("ppo-stored", "ppo-stored-eighth-0-5-3s", "cpu"),
                                             ("hnppo-fc", "paper-full-0-1-3s", "cpu"),
                                             ("hnppo-fc", "paper-full-0-5-3s", "cpu"),
-                                            ("hnppo-fc", "paper-full-h20-0-5-3s", "cpu"),
+                                            # ran as flags on cpu, which are --preset paper-full
+                                            # (tests/test_cli.py::test_the_paper_full_preset_is_the_h20_runs_flags)
+                                            ("hnppo-fc", "paper-full-h20-0-5-3s", "paper-full"),
                                             ("hnppo-fc", "paper-full-h20-ninth-0-5-3s", "paper-full"),
                                             ("ppo-stored", "ppo-stored-ninth-0-5-3s", "cpu")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
@@ -465,15 +465,11 @@ def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, fold
     recorded = json.loads((run / "results.json").read_text())
     flags = REPLAYED_FLAGS.get(folder, ())
     config = _config("--method", method, "--preset", preset, *flags)
-    from experiments.presets import PRESETS
-
     # A protocol field set on the command line makes the protocol the report's "custom" one.
     named_protocol = PRESETS[preset].protocol
     if "--protocol" in flags:
         named_protocol = flags[flags.index("--protocol") + 1]
-    if "--restart-source" in flags:  # H20's three restart flags are today's adaptive-embedding-output-reset
-        named_protocol = "adaptive-embedding-output-reset" if "paper-full-h20" in folder else "custom"
-    assert config.protocol.name == named_protocol
+    assert config.protocol.name == ("custom" if "--restart-source" in flags else named_protocol)
     chunks, restarts = branch.replay_schedule(config, recorded["tasks"], recorded, len(recorded["tasks"]) - 1)
     assert chunks == recorded["task_chunks"] and restarts == recorded["restarts"]
     study_config = study_lib.config_from_study(json.loads((run / "study.json").read_text()))
