@@ -17,6 +17,7 @@ SIXTH_SEEDS = (1600, 1700, 1800)
 SEVENTH_SEEDS = (1900, 2000, 2100)
 EIGHTH_SEEDS = (2200, 2300, 2400)
 NINTH_SEEDS = (2500, 2600, 2700)
+TENTH_SEEDS = (2800, 2900, 3000)
 
 # Every set by the name seed_group gives a run whose seeds all come from it, in the order they were added.
 SEED_SETS = MappingProxyType({
@@ -30,6 +31,7 @@ SEED_SETS = MappingProxyType({
     "seventh held-out": SEVENTH_SEEDS,
     "eighth held-out": EIGHTH_SEEDS,
     "ninth held-out": NINTH_SEEDS,
+    "tenth held-out": TENTH_SEEDS,
 })
 
 

@@ -363,7 +363,7 @@ def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():
     """A report's columns are split by seed group, so a run on the second held-out set sits apart from one
     on the first (docs/DECISIONS.md, "Tuning and held-out seeds")."""
     from experiments.seeds import (EIGHTH_SEEDS, FRESH_SEEDS, HELD_OUT_SEEDS, NINTH_SEEDS, SEED_SETS,
-                                   SEVENTH_SEEDS, THIRD_SEEDS, TUNING_SEEDS, seed_group)
+                                   SEVENTH_SEEDS, TENTH_SEEDS, THIRD_SEEDS, TUNING_SEEDS, seed_group)
 
     assert seed_group(TUNING_SEEDS) == "tuning" and seed_group([1]) == "tuning"
     assert seed_group(HELD_OUT_SEEDS) == "held-out" and seed_group(FRESH_SEEDS) == "fresh held-out"
@@ -374,9 +374,10 @@ def test_seed_groups_name_the_tuning_held_out_and_fresh_sets():
     assert seed_group(EIGHTH_SEEDS) == "eighth held-out" and seed_group([2200, 2100]) == "held-out"
     assert seed_group([2400]) == "eighth held-out" and seed_group([2500]) == "ninth held-out"
     assert seed_group(NINTH_SEEDS) == "ninth held-out" and seed_group([2500, 2400]) == "held-out"
-    assert seed_group([2800]) == "held-out"
+    assert seed_group(TENTH_SEEDS) == "tenth held-out" and seed_group([2800, 2700]) == "held-out"
+    assert seed_group([3100]) == "held-out"
     for name, members in SEED_SETS.items():
         assert seed_group(members) == name and seed_group(members[:1]) == name
-    assert list(SEED_SETS)[-1] == "ninth held-out"  # the newest set last
+    assert list(SEED_SETS)[-1] == "tenth held-out"  # the newest set last
     sets = [set(members) for members in SEED_SETS.values()]
     assert sum(map(len, sets)) == len(set().union(*sets))  # no seed in two sets
