@@ -604,15 +604,18 @@ def make_update_step(config: HNPPOConfig, loss_fn: LossFn | None = None) -> Call
         embeddings = state.embeddings.at[task_id].set(embedding + emb_update)
 
         # 4.-5. lookahead dTheta (theta's optimizer state not advanced) and the regularizer's gradient there.
-        if config.beta > 0:
+        # The last slot is never an earlier task (task_id < max_tasks), so the regularizer skips it: a sixth
+        # less of its work at six tasks, the same value.
+        if config.beta > 0 and config.max_tasks > 1:
             if config.lookahead:
                 delta = lookahead_step(opts.theta, g_theta, state.theta_opt_state, state.theta)
             else:
                 delta = jax.tree_util.tree_map(jnp.zeros_like, state.theta)
+            earlier = slice(0, config.max_tasks - 1)
             reg_loss, g_reg = jax.value_and_grad(output_regularizer)(
-                state.theta, delta, state.embeddings, state.targets, state.target_mask, task_id,
-                config.beta, spec, entries)
-        else:  # beta = 0 (ablation): the regularizer is identically zero; skip its cost.
+                state.theta, delta, state.embeddings[earlier], state.targets[earlier],
+                state.target_mask[earlier], task_id, config.beta, spec, entries)
+        else:  # beta = 0 (ablation) or a single task: the regularizer is identically zero; skip its cost.
             reg_loss = jnp.zeros((), jnp.float32)
             g_reg = jax.tree_util.tree_map(jnp.zeros_like, state.theta)
         g_theta_total = jax.tree_util.tree_map(jnp.add, g_theta, g_reg)

@@ -129,6 +129,36 @@ def test_update_follows_reference_order(variant):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
+def test_the_regularizer_at_the_last_task_covers_every_earlier_slot(variant):
+    """The step runs the regularizer over all slots but the last (which is never an earlier task); at the
+    last task, where every other slot is held, its value is the regularizer's over the full arrays."""
+    cfg = variant.cfg
+    s1, _ = variant.step(variant.state, variant.batch)
+    s2 = variant.start(s1, cfg.max_tasks - 1, jax.random.PRNGKey(5))  # every earlier slot recorded
+    spec, opts, loss_fn = cfg.hypernet_spec, make_optimizers(cfg), make_ppo_loss(cfg.loss)
+
+    def objective(theta, emb, critic):
+        gen = generate_params(theta, emb, spec)
+        return loss_fn(gen["actor"], gen["critic"] if cfg.generated_critic else critic, variant.batch)[0]
+
+    grads = jax.grad(objective, argnums=(0, 1, 2))(s2.theta, s2.embeddings[cfg.max_tasks - 1], s2.critic)
+    g_theta = clip_by_joint_norm(grads, cfg.max_grad_norm)[0][0]
+    delta = lookahead_step(opts.theta, g_theta, s2.theta_opt_state, s2.theta)
+    full = output_regularizer(s2.theta, delta, s2.embeddings, s2.targets, s2.target_mask, cfg.max_tasks - 1,
+                              cfg.beta, spec)
+    _, m = variant.step(s2, variant.batch)
+    assert float(full) > 0 and int(np.sum(np.asarray(s2.target_mask))) == cfg.max_tasks - 1
+    np.testing.assert_allclose(float(m["reg_loss"]), float(full), rtol=1e-5)
+
+
+def test_a_single_task_step_has_no_regularizer():
+    cfg = HNPPOConfig(network=TINY, hypernet_hidden=(16,), embedding_dim=4, max_tasks=1, beta=1.0)
+    state = start_task(hnppo_init(jax.random.PRNGKey(0), cfg), 0, jax.random.PRNGKey(1), cfg)
+    s1, m = jax.jit(make_update_step(cfg))(state, _batch(jax.random.PRNGKey(2)))
+    assert float(m["reg_loss"]) == 0.0 and int(m["nonfinite"]) == 0
+    assert not _leaves_equal(s1.theta, state.theta)
+
+
 def test_nan_loss_skips_step(variant):
     s0 = variant.state
     bad = variant.batch.replace(obs=variant.batch.obs.at[3, 1].set(jnp.nan))
