@@ -410,14 +410,16 @@ def protocol_tables(runs: list[dict]) -> list[str]:
 
 
 def configuration_key(r: dict) -> tuple:
-    """What makes two runs one configuration: method, preset and config, the config read through the
-    current dataclasses (:func:`hnppo_jax.study.study_identity`), so that a run recorded before a field
-    existed pools with a run that has the field at its default. The label and the protocol follow from
-    these (run_label, run_protocol), so runs of one key share them too."""
+    """What makes two runs one configuration: method and config, the config read through the current
+    dataclasses (:func:`hnppo_jax.study.study_identity`), so that a run recorded before a field existed
+    pools with a run that has the field at its default. Not the preset's name: the recorded config is all
+    that a preset sets, so a run made with flags and one made with the preset that names them are one
+    configuration (the paper-full preset's two held-out rows). The label and the protocol follow from these
+    (run_label, run_protocol), so runs of one key share them too."""
     from hnppo_jax.study import study_identity
 
     config = study_identity({"method": r["method"], "config": r.get("config") or {}})["config"]
-    return r["method"], r.get("preset"), json.dumps(config, sort_keys=True)
+    return r["method"], json.dumps(config, sort_keys=True)
 
 
 def _seed_readings(runs: list[dict]) -> list[tuple[int, dict]]:

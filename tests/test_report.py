@@ -258,6 +258,9 @@ def test_held_out_sets_of_one_configuration_are_pooled_and_nothing_else_is():
     assert pooled_held_out([first, run("d", (1, 27182, 31415), (1, 1, 1))]) == []  # tuning seeds
     assert pooled_held_out([first, run("e", (400, 500, 600), (1, 1, 1), beta=0.5)]) == []  # another config
     assert pooled_held_out([first, run("f", (400, 500, 600), (1, 1, 1), tasks=range(3))]) == []
+    # the preset's name is not part of a configuration: its recorded config is
+    [r] = pooled_held_out([first, {**run("g", (400, 500, 600), (1, 1, 1)), "preset": "cpu"}])
+    assert r["seeds"] == [100, 200, 300, 400, 500, 600]
     assert pooled_table([first]) == []
 
 
