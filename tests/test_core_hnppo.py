@@ -55,6 +55,17 @@ def _leaves_equal(a, b):
                for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
+def _task_loss(cfg, batch):
+    """The PPO loss of the network generated for an embedding: step 1's objective, written out by hand."""
+    spec, loss_fn = cfg.hypernet_spec, make_ppo_loss(cfg.loss)
+
+    def objective(theta, emb, critic):
+        gen = generate_params(theta, emb, spec)
+        return loss_fn(gen["actor"], gen["critic"] if cfg.generated_critic else critic, batch)[0]
+
+    return objective
+
+
 def test_only_current_embedding_row_changes(variant):
     s0 = variant.state
     s1, m = variant.step(s0, variant.batch)
@@ -90,16 +101,12 @@ def test_joint_clipping(variant):
 def test_update_follows_reference_order(variant):
     """Recompute steps 1-6 by hand from the library pieces and compare the resulting parameters."""
     cfg, s0, batch = variant.cfg, variant.state, variant.batch
-    spec, opts, loss_fn = cfg.hypernet_spec, make_optimizers(cfg), make_ppo_loss(cfg.loss)
+    spec, opts = cfg.hypernet_spec, make_optimizers(cfg)
 
     @jax.jit
     def by_hand(s0, batch):
-        def objective(theta, emb, critic):
-            gen = generate_params(theta, emb, spec)
-            return loss_fn(gen["actor"], gen["critic"] if cfg.generated_critic else critic, batch)[0]
-
         emb = s0.embeddings[1]
-        grads = jax.grad(objective, argnums=(0, 1, 2))(s0.theta, emb, s0.critic)
+        grads = jax.grad(_task_loss(cfg, batch), argnums=(0, 1, 2))(s0.theta, emb, s0.critic)
         scale = jnp.minimum(1.0, cfg.max_grad_norm / (optax.tree.norm(grads) + 1e-6))
         g_theta, g_emb, g_critic = jax.tree_util.tree_map(lambda g: g * scale, grads)
         emb_new = emb + opts.embedding.update(g_emb, s0.embedding_opt_state, emb)[0]
@@ -135,13 +142,9 @@ def test_the_regularizer_at_the_last_task_covers_every_earlier_slot(variant):
     cfg = variant.cfg
     s1, _ = variant.step(variant.state, variant.batch)
     s2 = variant.start(s1, cfg.max_tasks - 1, jax.random.PRNGKey(5))  # every earlier slot recorded
-    spec, opts, loss_fn = cfg.hypernet_spec, make_optimizers(cfg), make_ppo_loss(cfg.loss)
-
-    def objective(theta, emb, critic):
-        gen = generate_params(theta, emb, spec)
-        return loss_fn(gen["actor"], gen["critic"] if cfg.generated_critic else critic, variant.batch)[0]
-
-    grads = jax.grad(objective, argnums=(0, 1, 2))(s2.theta, s2.embeddings[cfg.max_tasks - 1], s2.critic)
+    spec, opts = cfg.hypernet_spec, make_optimizers(cfg)
+    grads = jax.grad(_task_loss(cfg, variant.batch), argnums=(0, 1, 2))(
+        s2.theta, s2.embeddings[cfg.max_tasks - 1], s2.critic)
     g_theta = clip_by_joint_norm(grads, cfg.max_grad_norm)[0][0]
     delta = lookahead_step(opts.theta, g_theta, s2.theta_opt_state, s2.theta)
     full = output_regularizer(s2.theta, delta, s2.embeddings, s2.targets, s2.target_mask, cfg.max_tasks - 1,
