@@ -452,7 +452,8 @@ REPLAYED_FLAGS = {"compact-fc-base-beta05-0-5-3s": ("--beta", "0.5"),
                                             ("hnppo-fc", "paper-full-h20-0-5-3s", "paper-full"),
                                             ("hnppo-fc", "paper-full-h20-ninth-0-5-3s", "paper-full"),
                                             ("ppo-stored", "ppo-stored-ninth-0-5-3s", "cpu"),
-                                            ("hnppo-fc", "paper-full-tenth-0-5-3s", "paper-full")])
+                                            ("hnppo-fc", "paper-full-tenth-0-5-3s", "paper-full"),
+                                            ("ppo-stored", "ppo-stored-tenth-0-5-3s", "cpu")])
 def test_the_adaptive_protocol_decides_as_the_committed_studies_did(method, folder, preset):
     """The committed adaptive studies are what the main command gives (on the machine that ran them): the
     adaptive protocol (for the compact network, adaptive-embedding), replayed on each committed study's
